@@ -1,0 +1,1 @@
+"""Face models behind one interface (``FaceModel``): the built-in MakeHuman head and a FLAME loader."""

@@ -1,0 +1,1 @@
+"""Subcommands of the ``sunstage`` CLI; each module exposes ``register(subparsers)``."""
