@@ -1,0 +1,124 @@
+"""Analytic antialiasing of silhouette edges, which makes coverage differentiable.
+
+In the spirit of nvdiffrast's ``antialias`` (Laine et al. 2020): wherever two neighbouring
+pixels see different triangles across a *silhouette* edge of the nearer one, the edge's
+crossing point ``t`` on the segment between the pixel centres is computed from the vertex
+positions, and the pixel the edge lies in gets a box-filtered blend of the two colours.
+The blend weight depends on ``t``, so gradients reach the silhouette vertices: a mask loss
+on an antialiased coverage image moves the outline.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from renderer.geometry import dot
+from renderer.rasterize import Fragments
+
+
+def antialias(
+    color: Float[Array, "H W C"],
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    neighbors: Int[Array, "F 3"],
+) -> Float[Array, "H W C"]:
+    """Return ``color`` with silhouette edges antialiased (and differentiable in ``pos_h``).
+
+    Args:
+        color: ``(H, W, C)`` shaded image, background included.
+        fragments: the fragments ``color`` was shaded from.
+        pos_h: ``(V, 3)`` homogeneous pixel positions that were rasterized.
+        faces: ``(F, 3)`` triangles that were rasterized.
+        neighbors: ``(F, 3)`` from :func:`renderer.geometry.triangle_neighbors`: an edge is
+            a silhouette when it has no neighbour or its neighbour faces the other way.
+
+    Interior edges between triangles facing the same way are left alone, as in nvdiffrast,
+    so smooth surfaces get no spurious gradients at their triangle boundaries.
+    """
+    faces = jnp.asarray(faces, jnp.int32)
+    neighbors = jnp.asarray(neighbors, jnp.int32)
+    tri_h = pos_h[faces]
+    det = dot(tri_h[:, 0], jnp.cross(tri_h[:, 1], tri_h[:, 2]))
+    facing = jax.lax.stop_gradient(jnp.sign(det))
+    height, width = fragments.triangle_id.shape
+    rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
+    cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
+    centres = jnp.stack(jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), pos_h.dtype)), axis=-1)
+    tri_id = fragments.triangle_id
+    depth = jax.lax.stop_gradient(fragments.depth)
+
+    # The weights depend only on geometry; colours enter once, linearly, at the end. Each
+    # pixel pair (a, b) moves a toward b by w_a and b toward a by w_b.
+    out = color
+    for axis in (0, 1):
+        a = _slice(axis, 0, -1)
+        b = _slice(axis, 1, None)
+        weight_a, weight_b = _pair_weights(
+            tri_id[a],
+            tri_id[b],
+            depth[a],
+            depth[b],
+            centres[a],
+            centres[b],
+            tri_h,
+            neighbors,
+            facing,
+        )
+        difference = color[b] - color[a]
+        # Padding rather than .at[].add: JAX lowers sliced updates to scatters, slow on CPU.
+        before, after = [(0, 0)] * 3, [(0, 0)] * 3
+        before[axis], after[axis] = (0, 1), (1, 0)
+        out = out + jnp.pad(weight_a[..., None] * difference, before)
+        out = out - jnp.pad(weight_b[..., None] * difference, after)
+    return out
+
+
+def _slice(axis: int, start: int, stop: int | None) -> tuple[slice, slice]:
+    """Return an index selecting ``start:stop`` along ``axis`` (0 rows, 1 columns)."""
+    return (slice(start, stop), slice(None)) if axis == 0 else (slice(None), slice(start, stop))
+
+
+def _pair_weights(id_a, id_b, depth_a, depth_b, centre_a, centre_b, tri_h, neighbors, facing):
+    """Return how far pixels ``a`` and ``b`` blend toward each other across their edge."""
+    differ = id_a != id_b
+    # The occluding triangle is the one in front (any triangle is in front of background).
+    a_occludes = (id_a >= 0) & ((id_b < 0) | (depth_a <= depth_b))
+    occluder = jnp.where(a_occludes, id_a, id_b)
+    active = differ & (occluder >= 0)
+    safe = jnp.where(active, occluder, 0)
+    own = jnp.where(a_occludes[..., None], centre_a, centre_b)
+    other = jnp.where(a_occludes[..., None], centre_b, centre_a)
+
+    corners = tri_h[safe]  # (..., 3 vertices, 3)
+    p0, p1, p2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
+    sign = facing[safe]
+    # Edge function i vanishes on the edge through vertices i+1 and i+2: (i + 1) % 3 in
+    # triangle_neighbors' numbering. Written out per edge: small-axis reductions are slow on CPU.
+    crossings = []
+    for edge_fn in (jnp.cross(p1, p2), jnp.cross(p2, p0), jnp.cross(p0, p1)):
+        e_own = dot(edge_fn, own) * sign  # >= 0 inside the occluder
+        e_other = dot(edge_fn, other) * sign
+        leaving = (e_other < 0) & (e_own >= 0)
+        drop = jnp.where(leaving, e_own - e_other, 1.0)
+        crossings.append(jnp.where(leaving, e_own / drop, jnp.inf))
+    c0, c1, c2 = crossings
+    t = jnp.minimum(c0, jnp.minimum(c1, c2))
+    edge_neighbors = neighbors[safe]
+    neighbor = jnp.where(
+        (c0 <= c1) & (c0 <= c2),
+        edge_neighbors[..., 1],
+        jnp.where(c1 <= c2, edge_neighbors[..., 2], edge_neighbors[..., 0]),
+    )
+    silhouette = (neighbor < 0) | (facing[jnp.maximum(neighbor, 0)] != sign)
+    active = active & jnp.isfinite(t) & silhouette
+    t = jnp.where(active, t, 0.5)
+
+    # Box filter on the segment: the occluder covers [0, t] of it (own centre at 0, other at 1).
+    spill = jnp.clip(t - 0.5, 0.0, 0.5)  # occluder's share of the other pixel
+    shortfall = jnp.clip(0.5 - t, 0.0, 0.5)  # background's share of the own pixel
+    weight_a = jnp.where(a_occludes, shortfall, spill)
+    weight_b = jnp.where(a_occludes, spill, shortfall)
+    return weight_a, weight_b

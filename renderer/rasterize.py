@@ -1,0 +1,301 @@
+"""Rasterization: visibility by a scatter-min z-buffer over per-triangle pixel tiles.
+
+Coverage uses 2D homogeneous rasterization (Olano and Greer 1997): with the per-vertex
+homogeneous pixel positions ``P_i = (u_i w_i, v_i w_i, w_i)`` stacked as the columns of
+``M``, a pixel centre ``p = (u, v, 1)`` lies on the triangle, in front of the camera, exactly
+when every component of ``M^-1 p`` is positive. The rows of ``adj(M)`` are the edge
+functions ``C_i = P_j x P_k``, so ``e_i(p) = C_i . p`` is affine in the pixel and the
+perspective-correct barycentrics are ``b_i = e_i / sum(e)``. No clipping is needed for
+triangles that cross the camera plane, and edges shared by two triangles evaluate to
+exactly opposite values, so a closed mesh rasterizes without holes or double-counted
+pixels along its edges.
+
+Every triangle's screen bounding box is cut into ``tile x tile`` pixel tiles; the tiles of
+all triangles are laid out one after another (a prefix sum over tile counts), so a 1-pixel
+sliver and a triangle covering the whole image are handled by the same code, with work
+proportional to the covered bounding-box area. The total tile count is data-dependent:
+eagerly it is computed exactly; under ``jax.jit`` the caller passes a static ``max_tiles``
+and ``Fragments.overflow`` reports when it was too small (the image then has holes).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from renderer.geometry import dot
+
+# Depth written for pixels no triangle covers; finite so that arithmetic on it stays finite.
+EMPTY_DEPTH = 0.0
+
+
+class Fragments(eqx.Module):
+    """What each pixel of one view sees.
+
+    Attributes:
+        triangle_id: ``(H, W)`` int32 index into ``faces``; -1 where no triangle covers the
+            pixel centre. Piecewise constant, carries no gradient.
+        barycentrics: ``(H, W, 3)`` perspective-correct barycentrics of the pixel centre in
+            its triangle (they sum to 1); zeros on empty pixels. Differentiable with respect
+            to the vertex positions.
+        depth: ``(H, W)`` interpolated per-vertex ``depth`` at the pixel centre;
+            ``EMPTY_DEPTH`` (0) on empty pixels. Differentiable.
+        overflow: scalar bool, True when ``max_tiles`` was too small for this view and
+            some triangles were not (fully) rasterized.
+    """
+
+    triangle_id: Int[Array, "H W"]
+    barycentrics: Float[Array, "H W 3"]
+    depth: Float[Array, "H W"]
+    overflow: Bool[Array, ""]
+
+    @property
+    def mask(self) -> Bool[Array, "H W"]:
+        """Return the ``(H, W)`` coverage mask (pixel centre covered by a triangle)."""
+        return self.triangle_id >= 0
+
+
+def _edge_functions(tri_h: Float[Array, "F 3 3"]) -> Float[Array, "F 3 3"]:
+    """Return ``C[f, i] = P_j x P_k`` for ``(i, j, k)`` cyclic: row i is edge function i."""
+    p0, p1, p2 = tri_h[:, 0], tri_h[:, 1], tri_h[:, 2]
+    return jnp.stack([jnp.cross(p1, p2), jnp.cross(p2, p0), jnp.cross(p0, p1)], axis=1)
+
+
+def _screen_bounds(
+    tri_h: Float[Array, "F 3 3"], near: float
+) -> tuple[Float[Array, "F 2"], Float[Array, "F 2"], Bool[Array, " F"]]:
+    """Return the pixel-space bounding box of each triangle's part with ``w > near``.
+
+    A triangle crossing ``w = near`` is bounded by its vertices in front of the plane and
+    by the points where its edges cross it, which is the bounding box of the clipped
+    polygon. Returns ``(lo, hi, any_in_front)``.
+    """
+    w = tri_h[..., 2]
+    in_front = w > near
+    safe_w = jnp.where(in_front, w, 1.0)
+    uv = tri_h[..., :2] / safe_w[..., None]
+    points = [uv]
+    valid = [in_front]
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        wi, wj = w[:, i], w[:, j]
+        crosses = (wi > near) != (wj > near)
+        t = (near - wi) / jnp.where(crosses, wj - wi, 1.0)
+        crossing = tri_h[:, i] + t[:, None] * (tri_h[:, j] - tri_h[:, i])
+        points.append((crossing[:, :2] / near)[:, None])
+        valid.append(crosses[:, None])
+    points = jnp.concatenate(points, axis=1)
+    valid = jnp.concatenate(valid, axis=1)
+    lo = jnp.min(jnp.where(valid[..., None], points, jnp.inf), axis=1)
+    hi = jnp.max(jnp.where(valid[..., None], points, -jnp.inf), axis=1)
+    return lo, hi, jnp.any(in_front, axis=1)
+
+
+def rasterize(
+    pos_h: Float[Array, "V 3"],
+    depth: Float[Array, " V"],
+    faces: Int[Array, "F 3"],
+    resolution: tuple[int, int],
+    *,
+    tile: int = 8,
+    max_tiles: int | None = None,
+    near: float = 1e-4,
+    cull_backfaces: bool = False,
+) -> Fragments:
+    """Return the ``Fragments`` of one view: nearest triangle per pixel centre.
+
+    Args:
+        pos_h: ``(V, 3)`` homogeneous pixel positions ``(u w, v w, w)`` (see the package
+            docstring); from :func:`renderer.camera.project` or an orthographic camera.
+        depth: ``(V,)`` per-vertex value compared in the z-test (smaller wins) and returned
+            interpolated; the camera-space ``z`` for a pinhole camera.
+        faces: ``(F, 3)`` int32 vertex indices.
+        resolution: ``(H, W)`` in pixels.
+        tile: side in pixels of the tiles that triangle bounding boxes are cut into. Larger
+            tiles waste work on small triangles, smaller ones multiply the tile count.
+        max_tiles: static number of tile slots. ``None`` computes the exact count, which
+            needs concrete inputs (not under ``jax.jit``): pass a bound from
+            :func:`tile_count` with some margin there.
+        near: pixels whose interpolated ``w`` is at most ``near`` are not covered.
+        cull_backfaces: skip triangles whose outward normal (counter-clockwise winding)
+            faces away from the camera.
+
+    Visibility (which triangle wins) carries no gradient; barycentrics and depth are
+    differentiable with respect to ``pos_h`` and ``depth``. Empty pixels, degenerate
+    triangles and vertices behind the camera give finite values and finite gradients.
+    """
+    height, width = resolution
+    faces = jnp.asarray(faces, dtype=jnp.int32)
+    tri_id, overflow = _visibility(
+        jax.lax.stop_gradient(pos_h),
+        jax.lax.stop_gradient(depth),
+        faces,
+        height,
+        width,
+        tile=tile,
+        max_tiles=max_tiles,
+        near=near,
+        cull_backfaces=cull_backfaces,
+    )
+    bary, interpolated_depth = _barycentrics(pos_h, depth, faces, tri_id)
+    return Fragments(tri_id, bary, interpolated_depth, overflow)
+
+
+def tile_count(
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    resolution: tuple[int, int],
+    *,
+    tile: int = 8,
+    near: float = 1e-4,
+) -> Int[Array, ""]:
+    """Return the number of tile slots ``rasterize`` needs for this view (a scalar)."""
+    tri_h = jnp.asarray(pos_h)[jnp.asarray(faces)]
+    counts, *_ = _tiles_per_triangle(tri_h, resolution[0], resolution[1], tile, near)
+    return jnp.sum(counts)
+
+
+def _tiles_per_triangle(tri_h, height, width, tile, near):
+    """Return per-triangle tile counts, tiles along x, first pixel column and row."""
+    lo, hi, any_in_front = _screen_bounds(tri_h, near)
+    # Pixel centres are at integer + 0.5: the covered columns are ceil(lo - 0.5)..floor(hi - 0.5).
+    # Clip in float first so that huge or infinite bounds never overflow the int cast.
+    first = jnp.ceil(jnp.clip(lo - 0.5, -1.0, jnp.array([width, height], lo.dtype)))
+    last = jnp.floor(jnp.clip(hi - 0.5, -1.0, jnp.array([width, height], hi.dtype)))
+    first = jnp.maximum(first, 0.0).astype(jnp.int32)
+    last = jnp.minimum(last, jnp.array([width - 1, height - 1], hi.dtype)).astype(jnp.int32)
+    extent = last - first + 1
+    finite = jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi), axis=1)
+    nonempty = jnp.all(extent > 0, axis=1) & finite & any_in_front
+    tiles_xy = jnp.where(nonempty[:, None], (extent + tile - 1) // tile, 0)
+    counts = tiles_xy[:, 0] * tiles_xy[:, 1]
+    return counts, tiles_xy[:, 0], first
+
+
+def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cull_backfaces):
+    """Return ``(triangle_id (H, W), overflow)`` by a two-pass scatter z-buffer."""
+    tri_h = pos_h[faces]
+    tri_depth = depth[faces]
+    edges = _edge_functions(tri_h)
+    det = dot(tri_h[:, 0], edges[:, 0])
+    usable = (det != 0) & jnp.isfinite(det) & jnp.all(jnp.isfinite(tri_depth), axis=1)
+    if cull_backfaces:
+        # det(M) < 0 exactly when the outward normal faces the camera (package docstring).
+        usable &= det < 0
+    # Orient every edge function so that "inside" is positive, whatever the winding.
+    edges = edges * jnp.sign(det)[:, None, None]
+
+    counts, tiles_x, first = _tiles_per_triangle(tri_h, height, width, tile, near)
+    counts = jnp.where(usable, counts, 0)
+    ends = jnp.cumsum(counts)
+    total = ends[-1]
+    if max_tiles is None:
+        try:
+            max_tiles = max(int(total), 1)
+        except jax.errors.ConcretizationTypeError as error:
+            raise ValueError(
+                "rasterize() under jax.jit needs a static max_tiles; compute a bound with "
+                "renderer.rasterize.tile_count() outside jit and add a margin"
+            ) from error
+    # Round the slot count up so that repeated eager calls with similar meshes reuse shapes.
+    slots = _round_up(max_tiles)
+    slot = jnp.arange(slots, dtype=jnp.int32)
+    tri = jnp.minimum(jnp.searchsorted(ends, slot, side="right"), faces.shape[0] - 1)
+    local = slot - (ends[tri] - counts[tri])
+    tile_x = local % jnp.maximum(tiles_x[tri], 1)
+    tile_y = local // jnp.maximum(tiles_x[tri], 1)
+    offsets = jnp.arange(tile, dtype=jnp.int32)
+    cols = (first[tri, 0] + tile_x * tile)[:, None, None] + offsets[None, None, :]
+    rows = (first[tri, 1] + tile_y * tile)[:, None, None] + offsets[None, :, None]
+    cols, rows = jnp.broadcast_arrays(cols, rows)
+
+    # Everything tested per pixel is affine in the pixel centre: the three edge functions,
+    # their sum (|det| / w), and the numerators of the interpolated w and depth. Gathering one
+    # (S, 6, 3) block per tile keeps the per-pixel work to six dot products and one division.
+    planes = jnp.concatenate(
+        [
+            edges,
+            jnp.sum(edges, axis=1, keepdims=True),
+            jnp.einsum("fi,fij->fj", tri_h[..., 2], edges)[:, None],
+            jnp.einsum("fi,fij->fj", tri_depth, edges)[:, None],
+        ],
+        axis=1,
+    )[tri]
+    px = cols.astype(pos_h.dtype) + 0.5
+    py = rows.astype(pos_h.dtype) + 0.5
+    values = (
+        planes[:, None, None, :, 0] * px[..., None]
+        + planes[:, None, None, :, 1] * py[..., None]
+        + planes[:, None, None, :, 2]
+    )  # (S, T, T, 6)
+    total_value = values[..., 3]
+    inside = (values[..., 0] >= 0) & (values[..., 1] >= 0) & (values[..., 2] >= 0)
+    inside &= total_value > 0
+    in_front = values[..., 4] > near * total_value
+    z_hit = values[..., 5] / jnp.where(inside, total_value, 1.0)
+    covered = (
+        inside
+        & in_front
+        & (slot < total)[:, None, None]
+        & usable[tri][:, None, None]
+        & (cols < width)
+        & (rows < height)
+    )
+    pixel = jnp.where(covered, rows * width + cols, height * width).reshape(-1)
+    z_hit = z_hit.reshape(-1)
+    zbuffer = jnp.full((height * width,), jnp.inf, pos_h.dtype).at[pixel].min(z_hit, mode="drop")
+    nearest = covered.reshape(-1) & (z_hit == zbuffer.at[pixel].get(mode="fill", fill_value=0))
+    # Exact depth ties (shared edges, coplanar overlaps) go to the larger triangle index.
+    winner = jnp.where(nearest, pixel, height * width)
+    tri_per_fragment = jnp.broadcast_to(tri[:, None, None], covered.shape).reshape(-1)
+    tri_id = (
+        jnp.full((height * width,), -1, jnp.int32)
+        .at[winner]
+        .max(tri_per_fragment.astype(jnp.int32), mode="drop")
+    )
+    return tri_id.reshape(height, width), total > slots
+
+
+def _round_up(n: int) -> int:
+    """Return ``n`` rounded up to 1/16-octave steps (at most ~4.5% larger)."""
+    if n <= 256:
+        return 256
+    step = 2 ** max(math.floor(math.log2(n)) - 4, 0)
+    return -(-n // step) * step
+
+
+def _barycentrics(pos_h, depth, faces, tri_id):
+    """Return differentiable ``(barycentrics (H, W, 3), depth (H, W))`` of each pixel centre."""
+    height, width = tri_id.shape
+    covered = tri_id >= 0
+    safe_id = jnp.where(covered, tri_id, 0)
+    tri_faces = faces[safe_id]  # (H, W, 3)
+    tri_h = pos_h[tri_faces]  # (H, W, 3, 3)
+    p0, p1, p2 = tri_h[..., 0, :], tri_h[..., 1, :], tri_h[..., 2, :]
+    cols = jnp.arange(width, dtype=pos_h.dtype) + 0.5
+    rows = jnp.arange(height, dtype=pos_h.dtype) + 0.5
+    pixel = jnp.stack(
+        [
+            jnp.broadcast_to(cols[None, :], (height, width)),
+            jnp.broadcast_to(rows[:, None], (height, width)),
+            jnp.ones((height, width), pos_h.dtype),
+        ],
+        axis=-1,
+    )
+    values = jnp.stack(
+        [
+            dot(jnp.cross(p1, p2), pixel),
+            dot(jnp.cross(p2, p0), pixel),
+            dot(jnp.cross(p0, p1), pixel),
+        ],
+        axis=-1,
+    )
+    total = values[..., 0] + values[..., 1] + values[..., 2]
+    # Double where: empty pixels divide by 1, so neither values nor gradients become NaN.
+    safe_total = jnp.where(covered & (total != 0), total, 1.0)
+    bary = jnp.where(covered[..., None], values / safe_total[..., None], 0.0)
+    z = jnp.where(covered, dot(bary, depth[tri_faces]), EMPTY_DEPTH)
+    return bary, z

@@ -1,0 +1,177 @@
+"""Shading: energy-normalised Blinn-Phong for the sun, and environment lighting.
+
+An environment map follows the package's lat-long convention. It lights a surface either
+as SH9 irradiance (Ramamoorthi and Hanrahan 2001: cheap, diffuse only, unshadowed) or as a
+set of directional lights (a downsampled grid, as SunStage's 16x32 map, or importance
+samples), each of which the caller may shadow and shade with :func:`blinn_phong`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from renderer.geometry import dot, safe_normalize
+
+
+def blinn_phong(
+    albedo: Float[Array, "... 3"],
+    k_s: Float[Array, ...],
+    shininess: Float[Array, ...],
+    normal: Float[Array, "... 3"],
+    view_dir: Float[Array, "... 3"],
+    light_dir: Float[Array, "... 3"],
+    light_rgb: Float[Array, "... 3"],
+) -> tuple[Float[Array, "... 3"], Float[Array, "... 3"]]:
+    """Return ``(diffuse, specular)`` outgoing radiance from one directional light.
+
+    ``diffuse = albedo / pi * max(n.l, 0) * E`` and
+    ``specular = k_s (s + 2) / (2 pi) * max(n.h, 0)^s * max(n.l, 0) * E`` (SunStage
+    supplementary, Eq. 4), with ``h`` the half vector of ``l`` and ``v`` and ``E`` the
+    light's RGB irradiance at normal incidence. All directions are unit vectors pointing
+    away from the surface; arrays broadcast against each other. Shadowing is the caller's:
+    multiply by :func:`renderer.shadow.sun_visibility`.
+    """
+    n_dot_l = dot(normal, light_dir)
+    lit = n_dot_l > 0
+    cos_l = jnp.where(lit, n_dot_l, 0.0)[..., None]
+    half = safe_normalize(light_dir + view_dir)
+    n_dot_h = dot(normal, half)
+    facing = n_dot_h > 0
+    # Double where: x ** s at x = 0 has a NaN gradient with respect to s.
+    lobe = jnp.where(facing & lit, jnp.where(facing, n_dot_h, 1.0) ** shininess, 0.0)
+    norm = k_s * (shininess + 2.0) / (2.0 * math.pi)
+    diffuse = albedo / math.pi * cos_l * light_rgb
+    specular = (norm * lobe)[..., None] * cos_l * light_rgb
+    return diffuse, specular
+
+
+def env_directions(height: int, width: int) -> tuple[Float[Array, "H W 3"], Float[Array, " H"]]:
+    """Return the world direction of each lat-long pixel centre and each row's solid angle.
+
+    Row ``i`` spans ``theta`` in ``[pi i / H, pi (i + 1) / H]``; its pixels' solid angle is
+    exactly ``(2 pi / W) (cos theta_top - cos theta_bottom)``, so the weights sum to 4 pi.
+    """
+    v = (jnp.arange(height) + 0.5) / height
+    u = (jnp.arange(width) + 0.5) / width
+    theta = (math.pi * v)[:, None]
+    phi = (2.0 * math.pi * u)[None, :]
+    sin_t = jnp.sin(theta)
+    dirs = jnp.stack(
+        jnp.broadcast_arrays(sin_t * jnp.sin(phi), jnp.cos(theta), -sin_t * jnp.cos(phi)), -1
+    )
+    edges = math.pi * jnp.arange(height + 1) / height
+    solid_angle = (2.0 * math.pi / width) * (jnp.cos(edges[:-1]) - jnp.cos(edges[1:]))
+    return dirs, solid_angle
+
+
+def downsample_env(env: Float[Array, "H W 3"], size: tuple[int, int]) -> Float[Array, "h w 3"]:
+    """Return ``env`` averaged down to ``size = (h, w)``, preserving each block's power.
+
+    Block means are weighted by the fine rows' solid angles, so a sun near the horizon
+    keeps its energy. ``H`` and ``W`` must be multiples of ``h`` and ``w``.
+    """
+    height, width = env.shape[:2]
+    h, w = size
+    if height % h or width % w:
+        raise ValueError(f"environment map {height}x{width} is not a multiple of {h}x{w}")
+    _, solid = env_directions(height, width)
+    weights = jnp.broadcast_to(solid[:, None, None], (height, width, 1))
+    weighted = (env * weights).reshape(h, height // h, w, width // w, 3).sum(axis=(1, 3))
+    total = weights.reshape(h, height // h, w, width // w, 1).sum(axis=(1, 3))
+    return weighted / total
+
+
+def env_to_lights(env: Float[Array, "H W 3"]) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
+    """Return ``(directions, irradiance)``: each pixel of ``env`` as a directional light.
+
+    ``irradiance = radiance * solid angle``, so ``sum_k max(n . d_k, 0) irradiance_k`` is
+    the (unshadowed) irradiance from the map, as SunStage shades its 16x32 map.
+    """
+    height, width = env.shape[:2]
+    dirs, solid = env_directions(height, width)
+    rgb = env * solid[:, None, None]
+    return dirs.reshape(-1, 3), rgb.reshape(-1, 3)
+
+
+def importance_sample_env(
+    env: Float[Array, "H W 3"], count: int, key: jax.Array
+) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
+    """Return ``count`` directional lights drawn in proportion to each pixel's power.
+
+    Each light's irradiance is ``L Δω / (count P)`` for the pixel's probability ``P``, so the
+    lights are an unbiased estimate of :func:`env_to_lights`' full set: same expected
+    irradiance on every normal, far fewer lights on a map dominated by a sun.
+    """
+    dirs, rgb = env_to_lights(env)
+    power = jnp.sum(rgb, axis=-1)
+    probability = power / jnp.sum(power)
+    index = jax.random.choice(key, power.shape[0], (count,), p=probability)
+    return dirs[index], rgb[index] / (count * probability[index])[:, None]
+
+
+def lights_irradiance(
+    normal: Float[Array, "... 3"],
+    light_dirs: Float[Array, "N 3"],
+    light_rgb: Float[Array, "N 3"],
+    visibility: Float[Array, "... N"] | None = None,
+) -> Float[Array, "... 3"]:
+    """Return ``sum_k V_k max(n . d_k, 0) E_k``: irradiance from directional lights.
+
+    ``visibility`` (optional, ``(..., N)`` in ``[0, 1]``) shadows each light per point.
+    Memory is ``(..., N)``: at 224x224 with a 16x32 map that is 25.7M floats.
+    """
+    cosines = jnp.maximum(normal @ light_dirs.T, 0.0)
+    if visibility is not None:
+        cosines = cosines * visibility
+    return cosines @ light_rgb
+
+
+# Real SH basis constants for bands 0-2 (Ramamoorthi and Hanrahan 2001, Eq. 3).
+_SH_C0 = 0.282095
+_SH_C1 = 0.488603
+_SH_C2 = 1.092548
+_SH_C3 = 0.315392
+_SH_C4 = 0.546274
+# Convolution with the clamped cosine: A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4.
+_SH_BAND = (math.pi, 2.0 * math.pi / 3.0, 2.0 * math.pi / 3.0, 2.0 * math.pi / 3.0) + (
+    math.pi / 4.0,
+) * 5
+
+
+def sh9_basis(direction: Float[Array, "... 3"]) -> Float[Array, "... 9"]:
+    """Return the 9 real spherical-harmonic basis functions at unit ``direction``."""
+    x, y, z = direction[..., 0], direction[..., 1], direction[..., 2]
+    return jnp.stack(
+        [
+            jnp.full_like(x, _SH_C0),
+            _SH_C1 * y,
+            _SH_C1 * z,
+            _SH_C1 * x,
+            _SH_C2 * x * y,
+            _SH_C2 * y * z,
+            _SH_C3 * (3.0 * z * z - 1.0),
+            _SH_C2 * x * z,
+            _SH_C4 * (x * x - y * y),
+        ],
+        axis=-1,
+    )
+
+
+def sh9_from_env(env: Float[Array, "H W 3"]) -> Float[Array, "9 3"]:
+    """Return the SH9 projection of a lat-long radiance map (``(9, 3)`` coefficients)."""
+    dirs, rgb = env_to_lights(env)
+    return sh9_basis(dirs).T @ rgb
+
+
+def sh9_irradiance(coefficients: Float[Array, "9 3"], normal: Float[Array, "... 3"]):
+    """Return irradiance ``(..., 3)`` at unit ``normal`` from SH9 radiance coefficients.
+
+    Diffuse radiance is ``albedo / pi`` times this. Band-limited: accurate to a few percent
+    for any radiance (Ramamoorthi and Hanrahan), exact for a constant sky (``E = pi L``).
+    """
+    band = jnp.asarray(_SH_BAND, normal.dtype)
+    return sh9_basis(normal) @ (coefficients * band[:, None])
