@@ -103,6 +103,7 @@ def build_from_wheel(
         keep = head_mod.rigid_fraction(directions, head.vertices) < head_mod.MAX_RIGID_FRACTION
         sliders = tuple(s for s, k in zip(sliders, keep, strict=True) if k)
         identity = head_mod.decorrelate(directions[..., keep], config.n_identity)
+        identity = head_mod.cap_prior(identity, head.vertices, head.faces)
         say("building the expression basis")
         expression, names = head_mod.expression_basis(wheel, head)
     arrays = {

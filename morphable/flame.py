@@ -63,33 +63,41 @@ def _numpy_attr(module: str, name: str):
 class _RestrictedUnpickler(pickle.Unpickler):
     """Admit NumPy arrays and dtypes; map chumpy and SciPy sparse classes to ``_PickledState``."""
 
+    # Plain containers (chumpy's pickled state holds sets); none of them can run code.
+    _SAFE_BUILTINS = frozenset({"object", "set", "frozenset", "list", "dict", "tuple", "complex"})
     _ALLOWED = frozenset(
         {
             ("copy_reg", "_reconstructor"),
             ("copyreg", "_reconstructor"),
-            ("__builtin__", "object"),
-            ("builtins", "object"),
             ("numpy", "ndarray"),
             ("numpy", "dtype"),
             ("numpy.core.multiarray", "_reconstruct"),
             ("numpy._core.multiarray", "_reconstruct"),
             ("numpy.core.multiarray", "scalar"),
             ("numpy._core.multiarray", "scalar"),
+            # Python 3 pickles of arrays wrap raw bytes as _codecs.encode(text, "latin1").
+            ("_codecs", "encode"),
         }
     )
 
     def find_class(self, module: str, name: str):
         if module.startswith("chumpy") or module.startswith("scipy.sparse"):
             return _PickledState
+        if module in ("__builtin__", "builtins") and name in self._SAFE_BUILTINS:
+            import builtins
+
+            return getattr(builtins, name)
         if (module, name) in self._ALLOWED:
             if module in ("copy_reg", "copyreg"):
                 import copyreg
 
                 return copyreg._reconstructor
-            if module in ("__builtin__", "builtins"):
-                return object
             if module == "numpy":
                 return getattr(np, name)
+            if module == "_codecs":
+                import codecs
+
+                return codecs.encode
             return _numpy_attr(module, name)
         raise pickle.UnpicklingError(
             f"refusing to load {module}.{name} from a FLAME file (only arrays are expected)"

@@ -366,3 +366,52 @@ def decorrelate(directions: np.ndarray, n_components: int) -> IdentityBasis:
     loadings = loadings * signs[:, None]
     basis = (u[:, :k] * std * signs).reshape(v, 3, k)
     return IdentityBasis(basis=basis, scale=std, loadings=loadings, slider_std=np.sqrt(slider_var))
+
+
+def flip_free_extent(
+    vertices: np.ndarray, faces: np.ndarray, direction: np.ndarray, limit: float
+) -> float:
+    """Return the largest t <= limit such that vertices +- t * direction flip no triangle.
+
+    A triangle flips when its normal turns by more than 90 degrees from the template's.
+    Flips set in monotonically for a linear displacement in practice, so a bisection on t
+    (checking both signs) finds the onset to 1/1000 of ``limit``.
+    """
+    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
+    d0, d1, d2 = (direction[faces[:, k]] for k in range(3))
+    n0 = np.cross(v1 - v0, v2 - v0)
+
+    def flips(t: float) -> bool:
+        for s in (t, -t):
+            n = np.cross(v1 - v0 + s * (d1 - d0), v2 - v0 + s * (d2 - d0))
+            if (np.sum(n * n0, axis=1) <= 0).any():
+                return True
+        return False
+
+    if not flips(limit):
+        return limit
+    lo, hi = 0.0, limit
+    while hi - lo > 1e-3 * limit:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if flips(mid) else (mid, hi)
+    return lo
+
+
+def cap_prior(basis: IdentityBasis, vertices: np.ndarray, faces: np.ndarray) -> IdentityBasis:
+    """Return the basis with each prior scale capped so that +-3.3 sigma flips no triangle.
+
+    The slider prior allows combinations that fold small, tightly curved features (eyelid
+    folds, ears, nostrils) through themselves at 3 sigma; a linear basis is only valid where
+    it does not, so sigma_k = min(PCA sigma_k, flip-free extent / 3.3) (10% margin on 3 sigma).
+    """
+    factors = np.ones(len(basis.scale))
+    for k in range(len(basis.scale)):
+        column = basis.basis[..., k]
+        extent = flip_free_extent(vertices, faces, column, 3.3)
+        factors[k] = extent / 3.3
+    return IdentityBasis(
+        basis=basis.basis * factors,
+        scale=basis.scale * factors,
+        loadings=basis.loadings * factors[:, None],
+        slider_std=basis.slider_std,
+    )

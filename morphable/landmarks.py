@@ -212,6 +212,10 @@ def derive_ibug68(
     pts[0:17] = _jaw(outline, y_start)
 
     lm_faces, bary = meshops.closest_on_mesh(vertices, faces, skin, pts)
+    # Jaw points lie on the face outline: embed them in the face's own triangles, not in a
+    # neighbouring ear or scalp triangle that touches the same edge.
+    face = np.flatnonzero(regions["face"] & regions["skin"])
+    lm_faces[:17], bary[:17] = meshops.closest_on_mesh(vertices, faces, face, pts[:17])
     return LandmarkEmbedding(faces=lm_faces, barycentrics=bary, points=pts)
 
 

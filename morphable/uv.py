@@ -51,8 +51,10 @@ def split_by_chart(uv_faces: np.ndarray, chart: np.ndarray) -> tuple[np.ndarray,
 def triangle_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Return (F,) unsigned areas of triangles in 2D or 3D."""
     a, b, c = (points[faces[:, k]] for k in range(3))
-    cross = np.cross(b - a, c - a)
-    return 0.5 * (np.abs(cross) if cross.ndim == 1 else np.linalg.norm(cross, axis=-1))
+    e1, e2 = b - a, c - a
+    if points.shape[1] == 2:  # np.cross on 2-vectors is deprecated: write the 2D case out
+        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
