@@ -140,6 +140,12 @@ def child_barycentrics(faces: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray,
     return 4 * faces + child, new
 
 
+def _per_component(stencil: Stencil, basis) -> np.ndarray:
+    """Return the fine (C, V', 3) basis of a coarse (C, V, 3) one."""
+    per_vertex = np.moveaxis(np.asarray(basis, np.float64), 0, -1)  # (V, 3, C)
+    return np.moveaxis(stencil.apply(per_vertex), -1, 0)
+
+
 def subdivide(model: FaceModel) -> FaceModel:
     """Return the model with four times the triangles, bases and landmarks carried along."""
     template = np.asarray(model.template, dtype=np.float64)
@@ -156,10 +162,10 @@ def subdivide(model: FaceModel) -> FaceModel:
         "faces": fine_faces,
         "uvs": uvs,
         "uv_faces": uv_faces,
-        "identity_basis": stencil.apply(np.asarray(model.identity_basis, np.float64)),
+        "identity_basis": _per_component(stencil, model.identity_basis),
         "identity_scale": np.asarray(model.identity_scale),
         "identity_loadings": np.asarray(model.identity_loadings),
-        "expression_basis": stencil.apply(np.asarray(model.expression_basis, np.float64)),
+        "expression_basis": _per_component(stencil, model.expression_basis),
         "landmark_faces": lm_faces,
         "landmark_barycentrics": lm_bary,
         "region_faces": np.repeat(np.asarray(model.region_faces), 4, axis=1),

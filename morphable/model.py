@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from sunstage.errors import SunstageError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 # iBUG 68-point names, index = position in the iBUG order. "right"/"left" are the
 # subject's: the subject's right is -x in the model frame (image left in a frontal view).
@@ -60,12 +60,14 @@ class FaceModel(eqx.Module):
         uvs: (T, 2) float32 texture coordinates in [0, 1]^2 (v up).
         uv_faces: (F, 3) int32 indices into ``uvs``; triangle f's corners in UV. Seams split
             texture vertices, so ``uv_faces`` differs from ``faces``.
-        identity_basis: (V, 3, K) float32 displacement per unit identity coefficient; the
-            prior on every coefficient is N(0, 1).
+        identity_basis: (K, V, 3) float32 displacement per unit identity coefficient
+            (component-first: one contiguous (V, 3) field per component, which makes the
+            batched ``vertices`` a plain matrix product); the prior on every coefficient is
+            N(0, 1).
         identity_scale: (K,) float32 prior standard deviation of each component in metres
             (the L2 norm of its displacement field at coefficient 1).
         identity_loadings: (K, S) float32 source-slider values that make each component.
-        expression_basis: (V, 3, E) float32 displacement per unit expression weight.
+        expression_basis: (E, V, 3) float32 displacement per unit expression weight.
         landmark_faces: (68,) int32 triangle of each iBUG-68 landmark.
         landmark_barycentrics: (68, 3) float32 barycentric weights within that triangle.
         region_faces: (R, F) bool: which triangles belong to each region (regions overlap:
@@ -80,10 +82,10 @@ class FaceModel(eqx.Module):
     faces: Int[Array, "F 3"]
     uvs: Float[Array, "T 2"]
     uv_faces: Int[Array, "F 3"]
-    identity_basis: Float[Array, "V 3 K"]
+    identity_basis: Float[Array, "K V 3"]
     identity_scale: Float[Array, " K"]
     identity_loadings: Float[Array, "K S"]
-    expression_basis: Float[Array, "V 3 E"]
+    expression_basis: Float[Array, "E V 3"]
     landmark_faces: Int[Array, " 68"]
     landmark_barycentrics: Float[Array, "68 3"]
     region_faces: Bool[Array, "R F"]
@@ -98,11 +100,11 @@ class FaceModel(eqx.Module):
 
     @property
     def n_identity(self) -> int:
-        return int(self.identity_basis.shape[-1])
+        return int(self.identity_basis.shape[0])
 
     @property
     def n_expression(self) -> int:
-        return int(self.expression_basis.shape[-1])
+        return int(self.expression_basis.shape[0])
 
     def vertices(
         self, identity: Float[Array, " K"], expression: Float[Array, " E"]
@@ -114,8 +116,8 @@ class FaceModel(eqx.Module):
         """
         return (
             self.template
-            + jnp.tensordot(self.identity_basis, identity, axes=1)
-            + jnp.tensordot(self.expression_basis, expression, axes=1)
+            + jnp.tensordot(identity, self.identity_basis, axes=1)
+            + jnp.tensordot(expression, self.expression_basis, axes=1)
         )
 
     def landmarks(self, vertices: Float[Array, "V 3"]) -> Float[Array, "68 3"]:

@@ -78,8 +78,16 @@ def test_flame_2020_pickle_with_chumpy(tmp_path, fake_chumpy):
     model = load_flame(path, n_shape=20, n_expression=10)
     assert model.template.shape == (N_V, 3) and model.faces.shape == (N_F, 3)
     np.testing.assert_allclose(model.template, arrays["v_template"], atol=1e-6)
-    np.testing.assert_allclose(model.identity_basis, arrays["shapedirs"][..., :20], atol=1e-6)
-    np.testing.assert_allclose(model.expression_basis, arrays["shapedirs"][..., 300:310], atol=1e-6)
+    np.testing.assert_allclose(
+        np.moveaxis(np.asarray(model.identity_basis), 0, -1),
+        arrays["shapedirs"][..., :20],
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(
+        np.moveaxis(np.asarray(model.expression_basis), 0, -1),
+        arrays["shapedirs"][..., 300:310],
+        atol=1e-6,
+    )
     np.testing.assert_array_equal(model.landmark_faces, table["full_lmk_faces_idx"][0])
     assert model.vertices(np.zeros(20, np.float32), np.zeros(10, np.float32)).shape == (N_V, 3)
 

@@ -24,8 +24,8 @@ def test_counts_and_shapes(model):
     v = model.n_vertices
     f = model.faces.shape[0]
     assert 4300 < v < 4500 and 8500 < f < 8900
-    assert model.identity_basis.shape == (v, 3, model.n_identity)
-    assert model.expression_basis.shape == (v, 3, 52)
+    assert model.identity_basis.shape == (model.n_identity, v, 3)
+    assert model.expression_basis.shape == (52, v, 3)
     assert model.uv_faces.shape == (f, 3)
     assert model.landmark_faces.shape == (68,)
     assert model.identity_loadings.shape[0] == model.n_identity
@@ -38,7 +38,7 @@ def test_bases_are_finite(model):
 
 
 def test_identity_components_are_decorrelated_with_stated_scale(model):
-    b = np.asarray(model.identity_basis, np.float64).reshape(-1, model.n_identity)
+    b = np.asarray(model.identity_basis, np.float64).reshape(model.n_identity, -1).T
     gram = b.T @ b
     scale = np.asarray(model.identity_scale, np.float64)
     np.testing.assert_allclose(np.sqrt(np.diag(gram)), scale, rtol=1e-3)
@@ -54,7 +54,7 @@ def test_three_sigma_is_bounded_and_flips_nothing(model):
     face_vertices = np.unique(faces[np.asarray(model.region("face"))])
     for k in range(model.n_identity):
         for sign in (-3.0, 3.0):
-            shift = sign * basis[..., k]
+            shift = sign * basis[k]
             dist = np.linalg.norm(shift, axis=1)
             assert dist.max() < MAX_DISPLACEMENT_3SIGMA, (k, dist.max())
             assert dist[face_vertices].max() < MAX_FACE_DISPLACEMENT_3SIGMA, k
