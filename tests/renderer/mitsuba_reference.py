@@ -190,11 +190,12 @@ def render_sun_and_sky(
     *,
     sun_spp: int = 16,
     sky_spp: int = 4,
+    seed: int = 0,
 ) -> np.ndarray:
     """Return a sun-only plus a sky-only render (sun: emitter samples, sky: BSDF samples)."""
     sun_scene = scene(camera, shapes, {"sun": sun(light_dir, light_rgb)}, direct(1, 0))
     sky_scene = scene(camera, shapes, {"sky": sky(sky_radiance)}, direct(0, 1))
-    return render(sun_scene, sun_spp) + render(sky_scene, sky_spp, seed=1)
+    return render(sun_scene, sun_spp, seed=seed) + render(sky_scene, sky_spp, seed=seed + 1)
 
 
 def camera_rays(camera, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

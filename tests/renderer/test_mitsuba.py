@@ -206,6 +206,12 @@ def test_diffuse_sun_and_sky_psnr(shape):
     assert not np.any((covered ^ mask) & ~(dilate(mask) & ~erode(mask)))
     region = erode(mask, 1)
     assert region.sum() > 0.3 * mask.size
+    # Monte Carlo noise (pixel jitter for the sun; the cosine-sampled constant sky has none)
+    # is far below the threshold: two seeds agree to ~52 dB, so one render is within ~55 dB.
+    again = ref.render_sun_and_sky(cam, {"object": mesh}, SUN_DIR, SUN_RGB, SKY_RADIANCE, seed=7)
+    noise = psnr(again, reference, region)
+    print(f"{shape}: Mitsuba seed-to-seed PSNR {noise:.1f} dB")
+    assert noise >= 46.0
     for name, ours in (("sh9", sun + sky_sh9), ("env_to_lights", sun + sky_lights)):
         score = psnr(ours, reference, region)
         print(f"{shape}, {name} sky: PSNR {score:.2f} dB over {region.sum()} px")
@@ -227,9 +233,8 @@ def box_over_plane() -> tuple[np.ndarray, np.ndarray, int]:
     return verts, faces, len(plane_f)
 
 
-# The shadow map frames this sphere around the scene. Passed explicitly: the automatic
-# framing, renderer.shadow.bounding_sphere, broadcasts (V, 3) - (3,), which the strict rank
-# promotion of tests/conftest.py rejects.
+# The shadow map frames this sphere around the scene, passed explicitly so that the tile
+# budget computed outside jit (shadow_tiles) is for exactly the light camera used inside.
 SHADOW_CENTER = (0.0, 0.1, 0.0)
 SHADOW_RADIUS = 0.4
 SHADOW_RESOLUTION = 512
