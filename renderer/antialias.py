@@ -66,6 +66,7 @@ def antialias(
             tri_h,
             neighbors,
             facing,
+            axis,
         )
         difference = color[b] - color[a]
         # Padding rather than .at[].add: JAX lowers sliced updates to scatters, slow on CPU.
@@ -81,8 +82,13 @@ def _slice(axis: int, start: int, stop: int | None) -> tuple[slice, slice]:
     return (slice(start, stop), slice(None)) if axis == 0 else (slice(None), slice(start, stop))
 
 
-def _pair_weights(id_a, id_b, depth_a, depth_b, centre_a, centre_b, tri_h, neighbors, facing):
-    """Return how far pixels ``a`` and ``b`` blend toward each other across their edge."""
+def _pair_weights(id_a, id_b, depth_a, depth_b, centre_a, centre_b, tri_h, neighbors, facing, axis):
+    """Return how far pixels ``a`` and ``b`` blend toward each other across their edge.
+
+    ``axis`` is the direction from ``a`` to ``b`` (0: down a column, 1: along a row). As in
+    nvdiffrast, an edge is handled only by the pairs that cross it most squarely (nearly
+    vertical edges by horizontal pairs and vice versa), so no edge is blended twice.
+    """
     differ = id_a != id_b
     # The occluding triangle is the one in front (any triangle is in front of background).
     a_occludes = (id_a >= 0) & ((id_b < 0) | (depth_a <= depth_b))
@@ -97,23 +103,28 @@ def _pair_weights(id_a, id_b, depth_a, depth_b, centre_a, centre_b, tri_h, neigh
     sign = facing[safe]
     # Edge function i vanishes on the edge through vertices i+1 and i+2: (i + 1) % 3 in
     # triangle_neighbors' numbering. Written out per edge: small-axis reductions are slow on CPU.
-    crossings = []
+    crossings, steepness = [], []
     for edge_fn in (jnp.cross(p1, p2), jnp.cross(p2, p0), jnp.cross(p0, p1)):
         e_own = dot(edge_fn, own) * sign  # >= 0 inside the occluder
         e_other = dot(edge_fn, other) * sign
         leaving = (e_other < 0) & (e_own >= 0)
         drop = jnp.where(leaving, e_own - e_other, 1.0)
         crossings.append(jnp.where(leaving, e_own / drop, jnp.inf))
+        # The edge function's pixel-space gradient (C_x, C_y) is the edge's normal.
+        across, along = jnp.abs(edge_fn[..., 1 - axis]), jnp.abs(edge_fn[..., axis])
+        steepness.append(across > along if axis == 0 else across >= along)
     c0, c1, c2 = crossings
     t = jnp.minimum(c0, jnp.minimum(c1, c2))
+    first, second = (c0 <= c1) & (c0 <= c2), c1 <= c2
     edge_neighbors = neighbors[safe]
     neighbor = jnp.where(
-        (c0 <= c1) & (c0 <= c2),
+        first,
         edge_neighbors[..., 1],
-        jnp.where(c1 <= c2, edge_neighbors[..., 2], edge_neighbors[..., 0]),
+        jnp.where(second, edge_neighbors[..., 2], edge_neighbors[..., 0]),
     )
+    squarely = jnp.where(first, steepness[0], jnp.where(second, steepness[1], steepness[2]))
     silhouette = (neighbor < 0) | (facing[jnp.maximum(neighbor, 0)] != sign)
-    active = active & jnp.isfinite(t) & silhouette
+    active = active & jnp.isfinite(t) & silhouette & squarely
     t = jnp.where(active, t, 0.5)
 
     # Box filter on the segment: the occluder covers [0, t] of it (own centre at 0, other at 1).

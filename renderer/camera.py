@@ -68,7 +68,7 @@ class PinholeCamera(eqx.Module):
 
     def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
         """Return world points in the OpenCV camera frame."""
-        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[:3, 3]
+        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
 
     def project(
         self, points: Float[Array, "N 3"]
@@ -86,7 +86,7 @@ class PinholeCamera(eqx.Module):
 
     def view_directions(self, points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """Return unit vectors from world ``points`` toward the camera centre."""
-        return _normalize(self.center - points)
+        return _normalize(self.center.reshape((1,) * (points.ndim - 1) + (3,)) - points)
 
 
 def pinhole_from_c2w_gl(
@@ -136,7 +136,7 @@ class OrthographicCamera(eqx.Module):
 
     def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
         """Return world points in the camera's OpenCV frame."""
-        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[:3, 3]
+        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
 
     def project(
         self, points: Float[Array, "N 3"]

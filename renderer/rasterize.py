@@ -59,10 +59,23 @@ class Fragments(eqx.Module):
         return self.triangle_id >= 0
 
 
-def _edge_functions(tri_h: Float[Array, "F 3 3"]) -> Float[Array, "F 3 3"]:
-    """Return ``C[f, i] = P_j x P_k`` for ``(i, j, k)`` cyclic: row i is edge function i."""
-    p0, p1, p2 = tri_h[:, 0], tri_h[:, 1], tri_h[:, 2]
-    return jnp.stack([jnp.cross(p1, p2), jnp.cross(p2, p0), jnp.cross(p0, p1)], axis=1)
+def _edge_functions(
+    tri_h: Float[Array, "F 3 3"], faces: Int[Array, "F 3"]
+) -> Float[Array, "F 3 3"]:
+    """Return ``C[f, i] = P_j x P_k`` for ``(i, j, k)`` cyclic: row i is edge function i.
+
+    Each cross product is taken with its two vertices in increasing index order and then
+    negated if needed, so the two triangles sharing an edge get exactly opposite values
+    even where the compiler fuses multiplies and adds (which would break ``a x b = -b x a``
+    in the last bit and open pinholes along shared edges).
+    """
+    rows = []
+    for j, k in ((1, 2), (2, 0), (0, 1)):
+        swap = (faces[:, j] > faces[:, k])[:, None]
+        first = jnp.where(swap, tri_h[:, k], tri_h[:, j])
+        second = jnp.where(swap, tri_h[:, j], tri_h[:, k])
+        rows.append(jnp.where(swap, -jnp.cross(first, second), jnp.cross(first, second)))
+    return jnp.stack(rows, axis=1)
 
 
 def _screen_bounds(
@@ -163,10 +176,11 @@ def _tiles_per_triangle(tri_h, height, width, tile, near):
     lo, hi, any_in_front = _screen_bounds(tri_h, near)
     # Pixel centres are at integer + 0.5: the covered columns are ceil(lo - 0.5)..floor(hi - 0.5).
     # Clip in float first so that huge or infinite bounds never overflow the int cast.
-    first = jnp.ceil(jnp.clip(lo - 0.5, -1.0, jnp.array([width, height], lo.dtype)))
-    last = jnp.floor(jnp.clip(hi - 0.5, -1.0, jnp.array([width, height], hi.dtype)))
+    size = jnp.array([[width, height]], lo.dtype)
+    first = jnp.ceil(jnp.clip(lo - 0.5, -1.0, size))
+    last = jnp.floor(jnp.clip(hi - 0.5, -1.0, size))
     first = jnp.maximum(first, 0.0).astype(jnp.int32)
-    last = jnp.minimum(last, jnp.array([width - 1, height - 1], hi.dtype)).astype(jnp.int32)
+    last = jnp.minimum(last, size - 1).astype(jnp.int32)
     extent = last - first + 1
     finite = jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi), axis=1)
     nonempty = jnp.all(extent > 0, axis=1) & finite & any_in_front
@@ -179,7 +193,7 @@ def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cu
     """Return ``(triangle_id (H, W), overflow)`` by a two-pass scatter z-buffer."""
     tri_h = pos_h[faces]
     tri_depth = depth[faces]
-    edges = _edge_functions(tri_h)
+    edges = _edge_functions(tri_h, faces)
     det = dot(tri_h[:, 0], edges[:, 0])
     usable = (det != 0) & jnp.isfinite(det) & jnp.all(jnp.isfinite(tri_depth), axis=1)
     if cull_backfaces:
@@ -274,25 +288,19 @@ def _barycentrics(pos_h, depth, faces, tri_id):
     safe_id = jnp.where(covered, tri_id, 0)
     tri_faces = faces[safe_id]  # (H, W, 3)
     tri_h = pos_h[tri_faces]  # (H, W, 3, 3)
-    p0, p1, p2 = tri_h[..., 0, :], tri_h[..., 1, :], tri_h[..., 2, :]
     cols = jnp.arange(width, dtype=pos_h.dtype) + 0.5
     rows = jnp.arange(height, dtype=pos_h.dtype) + 0.5
-    pixel = jnp.stack(
-        [
-            jnp.broadcast_to(cols[None, :], (height, width)),
-            jnp.broadcast_to(rows[:, None], (height, width)),
-            jnp.ones((height, width), pos_h.dtype),
-        ],
-        axis=-1,
-    )
-    values = jnp.stack(
-        [
-            dot(jnp.cross(p1, p2), pixel),
-            dot(jnp.cross(p2, p0), pixel),
-            dot(jnp.cross(p0, p1), pixel),
-        ],
-        axis=-1,
-    )
+    # Move the origin to the pixel centre, q_i = (x_i - u w_i, y_i - v w_i): then the edge
+    # functions are 2x2 determinants of small numbers instead of cancelling products of
+    # large ones, which keeps float32 barycentrics accurate on triangles hundreds of px wide.
+    w = tri_h[..., 2]
+    qx = tri_h[..., 0] - cols[None, :, None] * w
+    qy = tri_h[..., 1] - rows[:, None, None] * w
+
+    def edge(j, k):
+        return qx[..., j] * qy[..., k] - qy[..., j] * qx[..., k]
+
+    values = jnp.stack([edge(1, 2), edge(2, 0), edge(0, 1)], axis=-1)
     total = values[..., 0] + values[..., 1] + values[..., 2]
     # Double where: empty pixels divide by 1, so neither values nor gradients become NaN.
     safe_total = jnp.where(covered & (total != 0), total, 1.0)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from renderer.antialias import antialias
 from renderer.camera import OrthographicCamera, light_camera
 from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize
@@ -40,7 +41,7 @@ class ShadowMap(eqx.Module):
 def bounding_sphere(verts: Float[Array, "V 3"]) -> tuple[Float[Array, " 3"], Float[Array, ""]]:
     """Return ``(center, radius)`` of a sphere containing all vertices (box centre based)."""
     center = 0.5 * (jnp.min(verts, axis=0) + jnp.max(verts, axis=0))
-    radius = jnp.max(jnp.linalg.norm(verts - center, axis=-1))
+    radius = jnp.max(jnp.linalg.norm(verts - center[None], axis=-1))
     return center, radius
 
 
@@ -53,6 +54,7 @@ def shadow_map(
     supersample: int = 1,
     center: Float[Array, " 3"] | None = None,
     radius: float | Float[Array, ""] | None = None,
+    neighbors: Int[Array, "F 3"] | None = None,
     max_tiles: int | None = None,
     tile: int = 8,
 ) -> ShadowMap:
@@ -66,6 +68,11 @@ def shadow_map(
             which turns occluder outlines into ramps the soft comparison can grade.
         center, radius: the sphere the light camera frames; by default the vertices'
             bounding sphere. The framing carries no gradient (it is a choice, not a fit).
+        neighbors: ``(F, 3)`` from :func:`renderer.geometry.triangle_neighbors`. When
+            given, occluder outlines in the map are antialiased
+            (:func:`renderer.antialias.antialias`), so a shadow edge moves continuously
+            with the sun direction and the geometry and gets gradients; without it the
+            outline is pinned to texels and the sun gets gradients only from shading.
         max_tiles, tile: passed to :func:`renderer.rasterize.rasterize` for the rendering
             at ``resolution * supersample``.
     """
@@ -81,6 +88,8 @@ def shadow_map(
     fragments = rasterize(pos_h, depth, faces, (size, size), tile=tile, max_tiles=max_tiles)
     far = 4.0 * radius
     depth_map = jnp.where(fragments.mask, fragments.depth, far)
+    if neighbors is not None:
+        depth_map = antialias(depth_map[..., None], fragments, pos_h, faces, neighbors)[..., 0]
     if supersample > 1:
         depth_map = depth_map.reshape(resolution, supersample, resolution, supersample)
         depth_map = depth_map.mean(axis=(1, 3))

@@ -64,3 +64,16 @@ def rasterize_reference(uv, w, depth, faces, resolution, edge_eps=1e-3, depth_ep
     depth_tie = finite & (gap <= depth_eps * np.maximum(np.abs(zbuf), 1.0))
     out_depth = np.where(tri_id >= 0, zbuf, 0.0)
     return tri_id, bary, out_depth, near_edge | depth_tie
+
+
+def jit_rasterize(pos_h, depth, faces, resolution, **options):
+    """Return ``rasterize(...)`` run under ``jax.jit`` (eager dispatch compiles op by op,
+    which dominates test time); the tile budget is computed eagerly first."""
+    import jax
+
+    from renderer.rasterize import rasterize, tile_count
+
+    tile = options.get("tile", 8)
+    slots = int(tile_count(pos_h, faces, resolution, tile=tile, near=options.get("near", 1e-4)))
+    options = {**options, "max_tiles": max(slots, 1)}
+    return jax.jit(lambda p, d, f: rasterize(p, d, f, resolution, **options))(pos_h, depth, faces)

@@ -1,0 +1,92 @@
+"""Antialiasing: box-filtered coverage at silhouettes, and gradients that move outlines."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from renderer.antialias import antialias
+from renderer.camera import look_at_gl, pinhole_from_c2w_gl
+from renderer.geometry import triangle_neighbors
+from renderer.rasterize import rasterize, tile_count
+
+SIZE = 48
+
+
+def _square(scale, angle=0.3):
+    """Return ``pos_h`` of a rotated square (orthographic, w = 1) of side ``scale`` px."""
+    corners = jnp.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * scale
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    rotated = corners @ jnp.array([[c, s], [-s, c]]) + jnp.array([[SIZE / 2 + 0.3, SIZE / 2 - 0.2]])
+    return jnp.concatenate([rotated, jnp.ones((4, 1))], axis=1)
+
+
+FACES = jnp.array([[0, 1, 2], [0, 2, 3]], jnp.int32)
+NEIGHBORS = jnp.asarray(triangle_neighbors(np.asarray(FACES)))
+
+
+def _coverage(pos_h, slots):
+    fragments = rasterize(pos_h, pos_h[:, 2], FACES, (SIZE, SIZE), max_tiles=slots)
+    hard = fragments.mask[..., None].astype(jnp.float32)
+    return antialias(hard, fragments, pos_h, FACES, NEIGHBORS)[..., 0]
+
+
+def test_antialiased_coverage_measures_area_and_its_derivative():
+    slots = int(tile_count(_square(30.0), FACES, (SIZE, SIZE))) + 64
+    area = jax.jit(lambda scale: jnp.sum(_coverage(_square(scale), slots)))
+    hard_area = float(jnp.sum(rasterize(_square(30.0), jnp.ones(4), FACES, (SIZE, SIZE)).mask))
+    # The box-filtered area is closer to the true 900 px^2 than the hard pixel count.
+    assert abs(float(area(30.0)) - 900.0) < 0.5 * abs(hard_area - 900.0) + 2.0
+    # d(area)/d(side) = 2 side for a square; the antialiased gradient sees it.
+    gradient = float(jax.jit(jax.grad(area))(30.0))
+    assert abs(gradient - 60.0) < 0.1 * 60.0
+    step = 0.25
+    numeric = (float(area(30.0 + step)) - float(area(30.0 - step))) / (2 * step)
+    assert abs(gradient - numeric) < 0.1 * abs(numeric)
+
+
+def test_silhouette_vertex_gradients_match_finite_differences():
+    rng = np.random.default_rng(0)
+    weights = jnp.asarray(rng.uniform(0.5, 1.5, (SIZE, SIZE)), jnp.float32)
+    base = _square(30.0)
+    slots = int(tile_count(base, FACES, (SIZE, SIZE))) + 64
+    loss = jax.jit(lambda p: jnp.sum(_coverage(p, slots) * weights))
+    grad = np.asarray(jax.jit(jax.grad(loss))(base))
+    assert np.abs(grad[:, :2]).max() > 1.0  # outline vertices do get gradients
+    # Finite differences averaged over a few sub-pixel offsets (the loss is piecewise smooth).
+    for vertex in range(4):
+        direction = np.zeros((4, 3), np.float32)
+        direction[vertex, :2] = rng.normal(size=2)
+        numeric = np.mean(
+            [
+                (loss(base + (o + 0.3) * direction) - loss(base + (o - 0.3) * direction)) / 0.6
+                for o in np.linspace(-0.4, 0.4, 5)
+            ]
+        )
+        analytic = float(np.sum(grad * direction))
+        assert (
+            abs(numeric - analytic)
+            < 0.15 * np.abs(grad[vertex]).sum() * np.abs(direction).sum() + 0.5
+        )
+
+
+def test_interior_edges_of_a_closed_mesh_are_left_alone():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    verts = jnp.asarray(sphere.vertices, jnp.float32)
+    faces = jnp.asarray(sphere.faces, jnp.int32)
+    c2w = look_at_gl(jnp.array([0.0, 0.0, 0.5]), jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    camera = pinhole_from_c2w_gl(c2w, 100.0, 100.0, 32.0, 32.0, 64, 64)
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True)
+    rng = np.random.default_rng(1)
+    color = jnp.asarray(rng.uniform(size=(64, 64, 3)), jnp.float32)
+    color = jnp.where(fragments.mask[..., None], color, 0.0)
+    out = antialias(color, fragments, pos_h, faces, jnp.asarray(triangle_neighbors(sphere.faces)))
+    changed = np.any(np.asarray(out) != np.asarray(color), axis=-1)
+    mask = np.asarray(fragments.mask)
+    interior = mask.copy()
+    for axis in (0, 1):
+        for shift in (1, -1):
+            interior &= np.roll(mask, shift, axis=axis)
+    assert changed.any()
+    assert not changed[interior].any()

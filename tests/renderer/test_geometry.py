@@ -1,0 +1,93 @@
+"""Normals, UV tangent frames, displacement-mapped normals and triangle adjacency."""
+
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from renderer.geometry import (
+    displaced_normals,
+    displacement_gradient,
+    safe_normalize,
+    triangle_neighbors,
+    uv_tangents,
+    vertex_normals,
+)
+from renderer.interpolate import sample_texture
+
+
+def test_vertex_normals_of_a_sphere_point_outward():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    verts = jnp.asarray(sphere.vertices, jnp.float32)
+    normals = np.asarray(vertex_normals(verts, jnp.asarray(sphere.faces, jnp.int32)))
+    radial = np.asarray(sphere.vertices) / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+    assert np.min(np.sum(normals * radial, axis=1)) > 0.999
+
+
+def _grid(n=9, size=0.2):
+    xs = np.linspace(0, size, n)
+    x, y = np.meshgrid(xs, xs)
+    verts = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], -1)
+    faces = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            i = r * n + c
+            faces += [[i, i + 1, i + n + 1], [i, i + n + 1, i + n]]
+    uv = verts[:, :2] / size
+    return (
+        jnp.asarray(verts, jnp.float32),
+        jnp.asarray(faces, jnp.int32),
+        jnp.asarray(uv, jnp.float32),
+    )
+
+
+def test_uv_tangents_of_a_plane_are_its_axes_scaled():
+    verts, faces, uv = _grid(size=0.2)
+    dp_du, dp_dv = uv_tangents(verts, faces, uv, faces)
+    np.testing.assert_allclose(np.asarray(dp_du), np.tile([0.2, 0, 0], (uv.shape[0], 1)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dp_dv), np.tile([0, 0.2, 0], (uv.shape[0], 1)), atol=1e-6)
+
+
+def test_displaced_normals_match_the_analytic_surface():
+    # Plane z = 0 with uv = (x, y) / L and displacement d = A sin(2 pi k u) cos(2 pi k v).
+    size, amplitude, k, res = 0.2, 0.002, 3, 256
+    v_rows = 1.0 - (np.arange(res) + 0.5) / res  # row 0 is v = 1 (top)
+    u_cols = (np.arange(res) + 0.5) / res
+    u_grid, v_grid = np.meshgrid(u_cols, v_rows)
+    disp = amplitude * np.sin(2 * np.pi * k * u_grid) * np.cos(2 * np.pi * k * v_grid)
+    grad_map = displacement_gradient(jnp.asarray(disp, jnp.float32))
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(0.1, 0.9, size=(200, 2))
+    grad = sample_texture(grad_map, jnp.asarray(uv, jnp.float32))
+    n = jnp.tile(jnp.array([[0.0, 0.0, 1.0]]), (200, 1))
+    t_u = jnp.tile(jnp.array([[size, 0.0, 0.0]]), (200, 1))
+    t_v = jnp.tile(jnp.array([[0.0, size, 0.0]]), (200, 1))
+    got = np.asarray(displaced_normals(n, t_u, t_v, grad))
+    u, v = uv[:, 0], uv[:, 1]
+    d_du = amplitude * 2 * np.pi * k * np.cos(2 * np.pi * k * u) * np.cos(2 * np.pi * k * v)
+    d_dv = -amplitude * 2 * np.pi * k * np.sin(2 * np.pi * k * u) * np.sin(2 * np.pi * k * v)
+    want = np.stack([-d_du / size, -d_dv / size, np.ones_like(u)], -1)
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    angle = np.degrees(np.arccos(np.clip(np.sum(got * want, axis=1), -1, 1)))
+    tilt = np.degrees(np.arccos(want[:, 2]))
+    assert tilt.max() > 5  # the test has teeth: normals tilt noticeably
+    assert angle.max() < 0.3
+    # Zero displacement returns the base normal; mirrored UVs keep it outward.
+    flat = displaced_normals(n, t_u, -t_v, jnp.zeros((200, 2)))
+    np.testing.assert_allclose(np.asarray(flat), np.asarray(n), atol=1e-6)
+
+
+def test_safe_normalize_is_finite_at_zero():
+    import jax
+
+    out, grad = jax.value_and_grad(lambda v: jnp.sum(safe_normalize(v)))(jnp.zeros((2, 3)))
+    assert float(out) == 0.0 and np.isfinite(np.asarray(grad)).all()
+
+
+def test_triangle_neighbors():
+    # Two triangles sharing edge (1, 2), plus an isolated one.
+    faces = np.array([[0, 1, 2], [2, 1, 3], [4, 5, 6]])
+    neighbors = triangle_neighbors(faces)
+    # Edge i joins vertices i and i+1: face 0's edge 1 is (1, 2), face 1's edge 0 is (2, 1).
+    np.testing.assert_array_equal(neighbors, [[-1, 1, -1], [0, -1, -1], [-1, -1, -1]])
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    assert (triangle_neighbors(sphere.faces) >= 0).all()
