@@ -152,3 +152,22 @@ def sun_visibility(
             + tap(1, 1) * fx * fy
         )
     return visibility.reshape(shape)
+
+
+def shadow_tile_count(
+    verts: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    light_dir: Float[Array, " 3"],
+    *,
+    resolution: int = 256,
+    supersample: int = 1,
+    tile: int = 8,
+) -> Int[Array, ""]:
+    """Return the rasterizer tile slots :func:`shadow_map` needs (pass it, plus a margin,
+    as ``max_tiles`` under ``jax.jit``)."""
+    from renderer.rasterize import tile_count
+
+    center, radius = bounding_sphere(verts)
+    size = resolution * supersample
+    pos_h, _ = light_camera(light_dir, center, radius, size).project(verts)
+    return tile_count(pos_h, faces, (size, size), tile=tile)

@@ -1,0 +1,42 @@
+"""``make bench``: run every benchmark, write JSON under ``bench/results/``.
+
+Resumable: a benchmark whose JSON already exists is skipped unless ``--force`` (each one
+writes its file atomically, so an interrupted run leaves no half-written result).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import pathlib
+import sys
+import time
+
+BENCHMARKS = ("model", "render")
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench.run", description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (minutes)")
+    parser.add_argument("--force", action="store_true", help="rerun benchmarks that have results")
+    parser.add_argument("--only", nargs="*", choices=BENCHMARKS, help="run just these")
+    parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in args.only or BENCHMARKS:
+        result_file = args.out / f"{name}.json"
+        if result_file.exists() and not args.force:
+            print(f"{name}: {result_file} exists, skipped (--force reruns it)")
+            continue
+        start = time.perf_counter()
+        print(f"{name}: running{' (quick)' if args.quick else ''} ...", flush=True)
+        result = importlib.import_module(f"bench.{name}").run(args.quick, args.out)
+        print(f"{name}: done in {time.perf_counter() - start:.0f} s -> {result_file}")
+        print(json.dumps(result, indent=1, default=str)[:2000])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""``sunstage demo``: run what exists of the pipeline on built-in data and write a report.
+
+Today that is the built-in head model and the differentiable renderer: the head is
+rendered under a sun with soft shadows and a sky, from a turn of viewpoints, as a capture
+would see it. The synthetic capture and the fit are later stages; until they exist the
+demo says so ("no fit yet") instead of pretending.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+
+from renderer.antialias import antialias
+from renderer.camera import look_at_gl, pinhole_from_c2w_gl
+from renderer.color import linear_to_srgb
+from renderer.geometry import safe_normalize, triangle_neighbors, vertex_normals
+from renderer.interpolate import interpolate
+from renderer.rasterize import rasterize, tile_count
+from renderer.shading import blinn_phong, sh9_irradiance
+from renderer.shadow import bounding_sphere, shadow_map, shadow_tile_count, sun_visibility
+from sunstage.io import write_json, write_png, write_text
+
+# Linear-RGB albedo per region for the preview (a plausible skin tone, redder lips).
+_REGION_ALBEDO = {
+    "skin": (0.55, 0.36, 0.28),
+    "lips": (0.50, 0.20, 0.18),
+    "eyebrows": (0.10, 0.07, 0.05),
+    "eyes": (0.70, 0.68, 0.66),
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("demo", help="run the pipeline on built-in data, write a report")
+    parser.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder")
+    parser.add_argument("--size", type=int, default=224, help="image size in pixels")
+    parser.add_argument("--views", type=int, default=8, help="viewpoints around the head")
+    parser.set_defaults(func=run)
+
+
+def _face_albedo(model) -> np.ndarray:
+    albedo = np.tile(np.array(_REGION_ALBEDO["skin"], np.float32), (model.faces.shape[0], 1))
+    for name in ("eyes", "eyebrows", "lips"):
+        if name in model.region_names:
+            albedo[np.asarray(model.region(name))] = _REGION_ALBEDO[name]
+    return albedo
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console()
+    from morphable import load_builtin
+
+    start = time.perf_counter()
+    with console.status("loading the built-in head model (built on first use)"):
+        model = load_builtin()
+    load_s = time.perf_counter() - start
+    verts = model.vertices(jnp.zeros(model.n_identity), jnp.zeros(model.n_expression))
+    faces = model.faces
+    neighbors = jnp.asarray(triangle_neighbors(np.asarray(faces)))
+    albedo_faces = jnp.asarray(_face_albedo(model))
+    center, radius = bounding_sphere(verts)
+    sun = safe_normalize(jnp.array([0.5, 0.6, 0.62]))
+    sun_rgb = jnp.array([[3.0, 2.9, 2.7]])
+    sky = jnp.zeros((9, 3)).at[0].set(jnp.array([0.35, 0.45, 0.6]) * 3.5449)  # L = c / Y00
+    size = args.size
+    focal = 1.7 * size
+    target = center + jnp.array([0.0, 0.02, 0.0])
+
+    def camera_at(angle):
+        eye = target + 0.45 * jnp.array([math.sin(angle), 0.0, math.cos(angle)])
+        c2w = look_at_gl(eye, target, jnp.array([0.0, 1.0, 0.0]))
+        return pinhole_from_c2w_gl(c2w, focal, focal, size / 2, size / 2, size, size)
+
+    budget = max(int(tile_count(*camera_at(a).project(verts)[:1], faces, (size, size)))
+                 for a in np.linspace(0, 2 * math.pi, args.views, endpoint=False))  # fmt: skip
+    budget = int(budget * 1.2) + 256
+    shadow_budget = int(int(shadow_tile_count(verts, faces, sun, resolution=512)) * 1.2) + 256
+
+    @jax.jit
+    def render(camera, verts, sun):
+        pos_h, depth = camera.project(verts)
+        fragments = rasterize(
+            pos_h, depth, faces, camera.resolution, max_tiles=budget, cull_backfaces=True
+        )
+        normal = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
+        points = interpolate(verts, fragments, faces)
+        albedo = albedo_faces[jnp.maximum(fragments.triangle_id, 0)]
+        shadow = shadow_map(
+            verts, faces, sun, resolution=512, neighbors=neighbors, max_tiles=shadow_budget
+        )
+        visibility = sun_visibility(points, shadow)[..., None]
+        diffuse, specular = blinn_phong(
+            albedo, jnp.full(albedo.shape[:2], 0.15), jnp.full(albedo.shape[:2], 25.0),
+            normal, camera.view_directions(points), sun[None, None], sun_rgb[None],
+        )  # fmt: skip
+        radiance = visibility * (diffuse + specular) + albedo / math.pi * sh9_irradiance(
+            sky, normal
+        )
+        background = jnp.broadcast_to(jnp.array([0.25, 0.3, 0.38]), radiance.shape)
+        image = jnp.where(fragments.mask[..., None], radiance, background)
+        return linear_to_srgb(antialias(image, fragments, pos_h, faces, neighbors))
+
+    out = args.out
+    timings = []
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("rendering the turn", total=args.views)
+        for index, angle in enumerate(np.linspace(0, 2 * math.pi, args.views, endpoint=False)):
+            tick = time.perf_counter()
+            image = np.asarray(jax.block_until_ready(render(camera_at(float(angle)), verts, sun)))
+            timings.append(time.perf_counter() - tick)
+            write_png(out / "renders" / f"view_{index:02d}.png", image)
+            progress.advance(task)
+
+    status = {
+        "model": model.name,
+        "vertices": model.n_vertices,
+        "triangles": int(faces.shape[0]),
+        "model_load_s": round(load_s, 3),
+        "render_ms_median_after_first": round(1e3 * float(np.median(timings[1:] or timings)), 2),
+        "first_render_s_incl_compile": round(timings[0], 3),
+        "views": args.views,
+        "fit": None,
+        "fit_status": "no fit yet: the synthetic capture and the fitting stages are not built",
+    }
+    write_json(out / "status.json", status)
+    lines = [
+        "# sunstage demo",
+        "",
+        f"Built-in head: {status['vertices']} vertices, {status['triangles']} triangles "
+        f"({model.name}); loaded in {status['model_load_s']} s.",
+        f"Rendered {args.views} views at {size}x{size} with soft sun shadows and an SH9 sky: "
+        f"{status['render_ms_median_after_first']} ms per view after compilation.",
+        "",
+        *[f"![view {i}](renders/view_{i:02d}.png)" for i in range(args.views)],
+        "",
+        "**No fit yet**: the synthetic capture and the fitting stages are not built.",
+        "",
+    ]
+    write_text(out / "report.md", "\n".join(lines))
+    console.print(f"wrote {out / 'report.md'} and {args.views} renders under {out / 'renders'}")
+    console.print("[yellow]no fit yet[/yellow]: the synthetic capture and the fit are not built")
+    return 0

@@ -1,0 +1,38 @@
+"""The ``sunstage`` command line: subcommands, errors, and the demo's outputs."""
+
+import json
+
+import pytest
+
+from sunstage.cli import main
+
+
+def test_help_lists_the_subcommands(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "demo" in out and "model" in out
+
+
+def test_unknown_subcommand_is_an_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["no-such-command"])
+    assert exit_info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_demo_writes_renders_a_report_and_says_there_is_no_fit(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--views", "2", "--size", "64"]) == 0
+    status = json.loads((tmp_path / "status.json").read_text())
+    assert status["fit"] is None and "no fit yet" in status["fit_status"]
+    assert status["triangles"] > 8000
+    renders = sorted((tmp_path / "renders").glob("view_*.png"))
+    assert len(renders) == 2
+    import cv2
+
+    image = cv2.imread(str(renders[0]))
+    assert image.shape == (64, 64, 3)
+    assert image.std() > 10  # a head, not a blank frame
+    assert "no fit yet" in (tmp_path / "report.md").read_text().lower()
+    assert not list(tmp_path.rglob("*.tmp"))
