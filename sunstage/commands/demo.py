@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     faces = model.faces
     neighbors = jnp.asarray(triangle_neighbors(np.asarray(faces)))
     albedo_faces = jnp.asarray(_face_albedo(model))
-    center, radius = bounding_sphere(verts)
+    center, _ = bounding_sphere(verts)
     sun = safe_normalize(jnp.array([0.5, 0.6, 0.62]))
     sun_rgb = jnp.array([[3.0, 2.9, 2.7]])
     sky = jnp.zeros((9, 3)).at[0].set(jnp.array([0.35, 0.45, 0.6]) * 3.5449)  # L = c / Y00
