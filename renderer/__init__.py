@@ -30,7 +30,7 @@ Sun and lights
 Environment maps
     Equirectangular (lat-long), linear HDR, world frame, ``(H, W, 3)`` with row 0 = +y.
     Pixel centre ``(u, v)`` in ``[0, 1)^2`` maps to ``theta = pi v`` (from +y),
-    ``phi = 2 pi u`` and direction ``(sin theta sin phi, cos theta, -sin theta cos phi)``,
+    ``phi = 2 pi u`` and direction ``(sin theta sin phi, cos theta, -sin theta cos phi)``.
     Mitsuba 3's ``envmap`` with an identity ``to_world`` agrees exactly in ``phi``; in
     ``theta`` it puts row ``i``'s centre at ``pi i / (H - 1)`` (first and last rows on the
     poles), at most half a row from ours (``tests/renderer/test_mitsuba.py`` checks both).
