@@ -145,6 +145,7 @@ def _frame_loss(
             resolution=SHADOW_RESOLUTION,
             center=shadow_center,
             radius=shadow_radius,
+            cull_backfaces=True,  # the head mesh is closed: the sunlit side faces the sun
             max_tiles=shadow_budget,
         )
         sun = sun * sun_visibility(points, shadow)[..., None]
@@ -199,7 +200,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     light_pos_h, _ = light.project(verts)
     budgets = {
         "budget": _budget(pos_h, faces_np, camera.resolution, front_only=True),
-        "shadow_budget": _budget(light_pos_h, faces_np, light.resolution, front_only=False),
+        "shadow_budget": _budget(light_pos_h, faces_np, light.resolution, front_only=True),
     }
     args = (
         verts,
@@ -257,7 +258,12 @@ def _overflow(verts, faces, camera, light, budgets) -> bool:
     )
     light_pos_h, light_depth = light.project(verts)
     shadow = rasterize(
-        light_pos_h, light_depth, faces, light.resolution, max_tiles=budgets["shadow_budget"]
+        light_pos_h,
+        light_depth,
+        faces,
+        light.resolution,
+        cull_backfaces=True,
+        max_tiles=budgets["shadow_budget"],
     )
     return bool(main.overflow) or bool(shadow.overflow)
 

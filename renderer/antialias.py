@@ -46,9 +46,32 @@ def antialias(
     height, width = fragments.triangle_id.shape
     rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
     cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
-    centres = jnp.stack(jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), pos_h.dtype)), axis=-1)
+    centres = jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), pos_h.dtype))
     tri_id = fragments.triangle_id
     depth = jax.lax.stop_gradient(fragments.depth)
+
+    # Everything about each pixel's own triangle is gathered once per pixel; a pixel pair
+    # then picks its occluder's data with a select. (Gathers, and the scatter-adds their
+    # gradients become, dominate on CPU.) Edge functions are oriented positive inside.
+    safe = jnp.maximum(tri_id, 0)
+    corners = tri_h[safe]  # (H, W, 3 vertices, 3)
+    sign = facing[safe][..., None]
+    p0, p1, p2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
+    # Kept as separate (H, W) planes per coefficient: per-pixel code on (H, W, 3) arrays
+    # vectorises poorly on CPU.
+    edge_fns = [
+        tuple(c[..., 0] for c in jnp.split(sign * jnp.cross(q, r), 3, axis=-1))
+        for q, r in ((p1, p2), (p2, p0), (p0, p1))
+    ]
+    # Edge function i vanishes on the edge through vertices i+1 and i+2: edge (i + 1) % 3 in
+    # triangle_neighbors' numbering. A silhouette edge has no neighbour or a neighbour
+    # facing the other way.
+    pixel_neighbors = neighbors[safe]
+    silhouettes = [
+        (pixel_neighbors[..., k] < 0)
+        | (facing[jnp.maximum(pixel_neighbors[..., k], 0)] != sign[..., 0])
+        for k in (1, 2, 0)
+    ]
 
     # The weights depend only on geometry; colours enter once, linearly, at the end. Each
     # pixel pair (a, b) moves a toward b by w_a and b toward a by w_b.
@@ -57,16 +80,7 @@ def antialias(
         a = _slice(axis, 0, -1)
         b = _slice(axis, 1, None)
         weight_a, weight_b = _pair_weights(
-            tri_id[a],
-            tri_id[b],
-            depth[a],
-            depth[b],
-            centres[a],
-            centres[b],
-            tri_h,
-            neighbors,
-            facing,
-            axis,
+            tri_id, depth, centres, edge_fns, silhouettes, a, b, axis
         )
         difference = color[b] - color[a]
         # Padding rather than .at[].add: JAX lowers sliced updates to scatters, slow on CPU.
@@ -82,49 +96,43 @@ def _slice(axis: int, start: int, stop: int | None) -> tuple[slice, slice]:
     return (slice(start, stop), slice(None)) if axis == 0 else (slice(None), slice(start, stop))
 
 
-def _pair_weights(id_a, id_b, depth_a, depth_b, centre_a, centre_b, tri_h, neighbors, facing, axis):
+def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
     """Return how far pixels ``a`` and ``b`` blend toward each other across their edge.
 
-    ``axis`` is the direction from ``a`` to ``b`` (0: down a column, 1: along a row). As in
-    nvdiffrast, an edge is handled only by the pairs that cross it most squarely (nearly
-    vertical edges by horizontal pairs and vice versa), so no edge is blended twice.
+    ``a`` and ``b`` index the two pixels of every pair, ``axis`` is the step from ``a`` to
+    ``b`` (0: down a column, 1: along a row). As in nvdiffrast, an edge is handled only by
+    the pairs that cross it most squarely (nearly vertical edges by horizontal pairs and vice
+    versa), so no edge is blended twice.
     """
+    id_a, id_b = tri_id[a], tri_id[b]
     differ = id_a != id_b
     # The occluding triangle is the one in front (any triangle is in front of background).
-    a_occludes = (id_a >= 0) & ((id_b < 0) | (depth_a <= depth_b))
-    occluder = jnp.where(a_occludes, id_a, id_b)
-    active = differ & (occluder >= 0)
-    safe = jnp.where(active, occluder, 0)
-    own = jnp.where(a_occludes[..., None], centre_a, centre_b)
-    other = jnp.where(a_occludes[..., None], centre_b, centre_a)
+    a_occludes = (id_a >= 0) & ((id_b < 0) | (depth[a] <= depth[b]))
+    active = differ & (jnp.where(a_occludes, id_a, id_b) >= 0)
+    own = [jnp.where(a_occludes, c[a], c[b]) for c in centres]
+    other = [jnp.where(a_occludes, c[b], c[a]) for c in centres]
 
-    corners = tri_h[safe]  # (..., 3 vertices, 3)
-    p0, p1, p2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
-    sign = facing[safe]
-    # Edge function i vanishes on the edge through vertices i+1 and i+2: (i + 1) % 3 in
-    # triangle_neighbors' numbering. Written out per edge: small-axis reductions are slow on CPU.
-    crossings, steepness = [], []
-    for edge_fn in (jnp.cross(p1, p2), jnp.cross(p2, p0), jnp.cross(p0, p1)):
-        e_own = dot(edge_fn, own) * sign  # >= 0 inside the occluder
-        e_other = dot(edge_fn, other) * sign
+    crossings, steepness, silhouette = [], [], []
+    for edge_fn, edge_silhouette in zip(edge_fns, silhouettes, strict=True):
+        occluder_fn = [jnp.where(a_occludes, c[a], c[b]) for c in edge_fn]
+        e_own = sum(c * x for c, x in zip(occluder_fn, own, strict=True))  # >= 0 inside
+        e_other = sum(c * x for c, x in zip(occluder_fn, other, strict=True))
         leaving = (e_other < 0) & (e_own >= 0)
         drop = jnp.where(leaving, e_own - e_other, 1.0)
         crossings.append(jnp.where(leaving, e_own / drop, jnp.inf))
         # The edge function's pixel-space gradient (C_x, C_y) is the edge's normal.
-        across, along = jnp.abs(edge_fn[..., 1 - axis]), jnp.abs(edge_fn[..., axis])
+        across = jnp.abs(occluder_fn[1 - axis])
+        along = jnp.abs(occluder_fn[axis])
         steepness.append(across > along if axis == 0 else across >= along)
+        silhouette.append(jnp.where(a_occludes, edge_silhouette[a], edge_silhouette[b]))
     c0, c1, c2 = crossings
     t = jnp.minimum(c0, jnp.minimum(c1, c2))
     first, second = (c0 <= c1) & (c0 <= c2), c1 <= c2
-    edge_neighbors = neighbors[safe]
-    neighbor = jnp.where(
-        first,
-        edge_neighbors[..., 1],
-        jnp.where(second, edge_neighbors[..., 2], edge_neighbors[..., 0]),
-    )
-    squarely = jnp.where(first, steepness[0], jnp.where(second, steepness[1], steepness[2]))
-    silhouette = (neighbor < 0) | (facing[jnp.maximum(neighbor, 0)] != sign)
-    active = active & jnp.isfinite(t) & silhouette & squarely
+
+    def chosen(values):
+        return jnp.where(first, values[0], jnp.where(second, values[1], values[2]))
+
+    active = active & jnp.isfinite(t) & chosen(silhouette) & chosen(steepness)
     t = jnp.where(active, t, 0.5)
 
     # Box filter on the segment: the occluder covers [0, t] of it (own centre at 0, other at 1).

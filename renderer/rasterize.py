@@ -113,7 +113,7 @@ def rasterize(
     faces: Int[Array, "F 3"],
     resolution: tuple[int, int],
     *,
-    tile: int = 8,
+    tile: int = 4,
     max_tiles: int | None = None,
     near: float = 1e-4,
     cull_backfaces: bool = False,
@@ -162,7 +162,7 @@ def tile_count(
     faces: Int[Array, "F 3"],
     resolution: tuple[int, int],
     *,
-    tile: int = 8,
+    tile: int = 4,
     near: float = 1e-4,
 ) -> Int[Array, ""]:
     """Return the number of tile slots ``rasterize`` needs for this view (a scalar)."""
@@ -227,29 +227,31 @@ def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cu
     cols, rows = jnp.broadcast_arrays(cols, rows)
 
     # Everything tested per pixel is affine in the pixel centre: the three edge functions,
-    # their sum (|det| / w), and the numerators of the interpolated w and depth. Gathering one
-    # (S, 6, 3) block per tile keeps the per-pixel work to six dot products and one division.
-    planes = jnp.concatenate(
-        [
-            edges,
-            jnp.sum(edges, axis=1, keepdims=True),
-            jnp.einsum("fi,fij->fj", tri_h[..., 2], edges)[:, None],
-            jnp.einsum("fi,fij->fj", tri_depth, edges)[:, None],
-        ],
-        axis=1,
-    )[tri]
+    # their sum (|det| / w), and the numerators of the interpolated w and depth. Each is
+    # evaluated as its own (S, T, T) plane: interleaved (..., 6) layouts vectorise poorly.
+    planes = [
+        edges[:, 0],
+        edges[:, 1],
+        edges[:, 2],
+        edges[:, 0] + edges[:, 1] + edges[:, 2],
+        jnp.einsum("fi,fij->fj", tri_h[..., 2], edges),
+        jnp.einsum("fi,fij->fj", tri_depth, edges),
+    ]
     px = cols.astype(pos_h.dtype) + 0.5
     py = rows.astype(pos_h.dtype) + 0.5
-    values = (
-        planes[:, None, None, :, 0] * px[..., None]
-        + planes[:, None, None, :, 1] * py[..., None]
-        + planes[:, None, None, :, 2]
-    )  # (S, T, T, 6)
-    total_value = values[..., 3]
-    inside = (values[..., 0] >= 0) & (values[..., 1] >= 0) & (values[..., 2] >= 0)
-    inside &= total_value > 0
-    in_front = values[..., 4] > near * total_value
-    z_hit = values[..., 5] / jnp.where(inside, total_value, 1.0)
+
+    def evaluate(plane):
+        coefficients = plane[tri]  # (S, 3)
+        return (
+            coefficients[:, 0, None, None] * px
+            + coefficients[:, 1, None, None] * py
+            + coefficients[:, 2, None, None]
+        )
+
+    e0, e1, e2, total_value, w_numerator, z_numerator = (evaluate(p) for p in planes)
+    inside = (e0 >= 0) & (e1 >= 0) & (e2 >= 0) & (total_value > 0)
+    in_front = w_numerator > near * total_value
+    z_hit = z_numerator / jnp.where(inside, total_value, 1.0)
     covered = (
         inside
         & in_front

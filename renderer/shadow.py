@@ -55,8 +55,9 @@ def shadow_map(
     center: Float[Array, " 3"] | None = None,
     radius: float | Float[Array, ""] | None = None,
     neighbors: Int[Array, "F 3"] | None = None,
+    cull_backfaces: bool = False,
     max_tiles: int | None = None,
-    tile: int = 8,
+    tile: int = 4,
 ) -> ShadowMap:
     """Return the sun's ``ShadowMap`` of a mesh: orthographic depth seen along ``-light_dir``.
 
@@ -73,6 +74,9 @@ def shadow_map(
             (:func:`renderer.antialias.antialias`), so a shadow edge moves continuously
             with the sun direction and the geometry and gets gradients; without it the
             outline is pinned to texels and the sun gets gradients only from shading.
+        cull_backfaces: skip triangles facing away from the sun. Exact for closed meshes
+            (the surface nearest the sun faces it) and half the work; leave it off for
+            open or single-sided geometry.
         max_tiles, tile: passed to :func:`renderer.rasterize.rasterize` for the rendering
             at ``resolution * supersample``.
     """
@@ -85,7 +89,15 @@ def shadow_map(
     size = resolution * supersample
     fine_camera = light_camera(light_dir, center, radius, size)
     pos_h, depth = fine_camera.project(verts)
-    fragments = rasterize(pos_h, depth, faces, (size, size), tile=tile, max_tiles=max_tiles)
+    fragments = rasterize(
+        pos_h,
+        depth,
+        faces,
+        (size, size),
+        tile=tile,
+        max_tiles=max_tiles,
+        cull_backfaces=cull_backfaces,
+    )
     far = 4.0 * radius
     depth_map = jnp.where(fragments.mask, fragments.depth, far)
     if neighbors is not None:
@@ -161,7 +173,7 @@ def shadow_tile_count(
     *,
     resolution: int = 256,
     supersample: int = 1,
-    tile: int = 8,
+    tile: int = 4,
 ) -> Int[Array, ""]:
     """Return the rasterizer tile slots :func:`shadow_map` needs (pass it, plus a margin,
     as ``max_tiles`` under ``jax.jit``)."""
