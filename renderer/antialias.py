@@ -112,28 +112,38 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
     own = [jnp.where(a_occludes, c[a], c[b]) for c in centres]
     other = [jnp.where(a_occludes, c[b], c[a]) for c in centres]
 
-    crossings, steepness, silhouette = [], [], []
+    # Which edge the segment leaves the occluder through, and whether it counts, is a
+    # discrete choice: make it without gradients, then differentiate one edge's crossing.
+    crossings, steepness, silhouette, occluder_fns = [], [], [], []
     for edge_fn, edge_silhouette in zip(edge_fns, silhouettes, strict=True):
         occluder_fn = [jnp.where(a_occludes, c[a], c[b]) for c in edge_fn]
-        e_own = sum(c * x for c, x in zip(occluder_fn, own, strict=True))  # >= 0 inside
-        e_other = sum(c * x for c, x in zip(occluder_fn, other, strict=True))
+        occluder_fns.append(occluder_fn)
+        fixed = [jax.lax.stop_gradient(c) for c in occluder_fn]
+        e_own = sum(c * x for c, x in zip(fixed, own, strict=True))  # >= 0 inside
+        e_other = sum(c * x for c, x in zip(fixed, other, strict=True))
         leaving = (e_other < 0) & (e_own >= 0)
         drop = jnp.where(leaving, e_own - e_other, 1.0)
         crossings.append(jnp.where(leaving, e_own / drop, jnp.inf))
         # The edge function's pixel-space gradient (C_x, C_y) is the edge's normal.
-        across = jnp.abs(occluder_fn[1 - axis])
-        along = jnp.abs(occluder_fn[axis])
+        across = jnp.abs(fixed[1 - axis])
+        along = jnp.abs(fixed[axis])
         steepness.append(across > along if axis == 0 else across >= along)
         silhouette.append(jnp.where(a_occludes, edge_silhouette[a], edge_silhouette[b]))
     c0, c1, c2 = crossings
-    t = jnp.minimum(c0, jnp.minimum(c1, c2))
     first, second = (c0 <= c1) & (c0 <= c2), c1 <= c2
 
     def chosen(values):
         return jnp.where(first, values[0], jnp.where(second, values[1], values[2]))
 
-    active = active & jnp.isfinite(t) & chosen(silhouette) & chosen(steepness)
-    t = jnp.where(active, t, 0.5)
+    t_fixed = jnp.minimum(c0, jnp.minimum(c1, c2))
+    active = active & jnp.isfinite(t_fixed) & chosen(silhouette) & chosen(steepness)
+    # The crossing of the chosen edge, differentiable in its coefficients (double where:
+    # inactive pairs divide by 1).
+    edge = [chosen([fn[k] for fn in occluder_fns]) for k in range(3)]
+    e_own = sum(c * x for c, x in zip(edge, own, strict=True))
+    e_other = sum(c * x for c, x in zip(edge, other, strict=True))
+    drop = jnp.where(active, e_own - e_other, 1.0)
+    t = jnp.where(active, e_own / drop, 0.5)
 
     # Box filter on the segment: the occluder covers [0, t] of it (own centre at 0, other at 1).
     spill = jnp.clip(t - 0.5, 0.0, 0.5)  # occluder's share of the other pixel

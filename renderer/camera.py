@@ -19,6 +19,11 @@ def _normalize(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _transform(matrix: Float[Array, "4 4"], points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
+    """Return ``R p + t`` for each point of ``points``."""
+    return points @ matrix[:3, :3].T + matrix[None, :3, 3]
+
+
 def rigid_inverse(transform: Float[Array, "4 4"]) -> Float[Array, "4 4"]:
     """Return the inverse of a rigid 4x4 transform (rotation and translation only)."""
     rotation_t = transform[:3, :3].T
@@ -68,7 +73,7 @@ class PinholeCamera(eqx.Module):
 
     def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
         """Return world points in the OpenCV camera frame."""
-        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
+        return _transform(self.world_to_camera, points)
 
     def project(
         self, points: Float[Array, "N 3"]
@@ -136,7 +141,7 @@ class OrthographicCamera(eqx.Module):
 
     def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
         """Return world points in the camera's OpenCV frame."""
-        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
+        return _transform(self.world_to_camera, points)
 
     def project(
         self, points: Float[Array, "N 3"]

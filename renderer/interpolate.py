@@ -27,13 +27,16 @@ def interpolate(
     """
     covered = fragments.triangle_id >= 0
     safe_id = jnp.where(covered, fragments.triangle_id, 0)
-    corner_values = attributes[jnp.asarray(faces)[safe_id]]  # (H, W, 3, C)
+    channels = attributes.shape[-1]
+    # One (3 C)-wide row per triangle gathered once per pixel: a single row gather, whose
+    # gradient is a single row scatter-add (separate small gathers dominate on CPU).
+    table = attributes[jnp.asarray(faces)].reshape(-1, 3 * channels)
+    corners = table[safe_id]  # (H, W, 3 C)
     bary = fragments.barycentrics
-    # Written out: XLA's CPU reduction over a size-3 middle axis is ~10x slower.
     values = (
-        bary[..., 0:1] * corner_values[..., 0, :]
-        + bary[..., 1:2] * corner_values[..., 1, :]
-        + bary[..., 2:3] * corner_values[..., 2, :]
+        bary[..., 0:1] * corners[..., :channels]
+        + bary[..., 1:2] * corners[..., channels : 2 * channels]
+        + bary[..., 2:3] * corners[..., 2 * channels :]
     )
     return jnp.where(covered[..., None], values, 0.0)
 

@@ -288,24 +288,28 @@ def _barycentrics(pos_h, depth, faces, tri_id):
     height, width = tri_id.shape
     covered = tri_id >= 0
     safe_id = jnp.where(covered, tri_id, 0)
-    tri_faces = faces[safe_id]  # (H, W, 3)
-    tri_h = pos_h[tri_faces]  # (H, W, 3, 3)
-    cols = jnp.arange(width, dtype=pos_h.dtype) + 0.5
-    rows = jnp.arange(height, dtype=pos_h.dtype) + 0.5
+    # One row per triangle (its corners' u w, v w, w and depth), gathered once per pixel:
+    # a single row gather whose gradient is a single row scatter, then (H, W) planes.
+    table = jnp.concatenate([pos_h, depth[:, None]], axis=1)[faces].reshape(-1, 12)
+    rows_of_pixels = table[safe_id]  # (H, W, 12)
+    x, y, w, d = (rows_of_pixels[..., c::4] for c in range(4))  # (H, W, 3) each
+    cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
+    rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
     # Move the origin to the pixel centre, q_i = (x_i - u w_i, y_i - v w_i): then the edge
     # functions are 2x2 determinants of small numbers instead of cancelling products of
     # large ones, which keeps float32 barycentrics accurate on triangles hundreds of px wide.
-    w = tri_h[..., 2]
-    qx = tri_h[..., 0] - cols[None, :, None] * w
-    qy = tri_h[..., 1] - rows[:, None, None] * w
+    qx = [x[..., k] - cols * w[..., k] for k in range(3)]
+    qy = [y[..., k] - rows * w[..., k] for k in range(3)]
 
     def edge(j, k):
-        return qx[..., j] * qy[..., k] - qy[..., j] * qx[..., k]
+        return qx[j] * qy[k] - qy[j] * qx[k]
 
-    values = jnp.stack([edge(1, 2), edge(2, 0), edge(0, 1)], axis=-1)
-    total = values[..., 0] + values[..., 1] + values[..., 2]
+    values = [edge(1, 2), edge(2, 0), edge(0, 1)]
+    total = values[0] + values[1] + values[2]
     # Double where: empty pixels divide by 1, so neither values nor gradients become NaN.
     safe_total = jnp.where(covered & (total != 0), total, 1.0)
-    bary = jnp.where(covered[..., None], values / safe_total[..., None], 0.0)
-    z = jnp.where(covered, dot(bary, depth[tri_faces]), EMPTY_DEPTH)
-    return bary, z
+    bary = [jnp.where(covered, v / safe_total, 0.0) for v in values]
+    z = jnp.where(
+        covered, bary[0] * d[..., 0] + bary[1] * d[..., 1] + bary[2] * d[..., 2], EMPTY_DEPTH
+    )
+    return jnp.stack(bary, axis=-1), z

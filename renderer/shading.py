@@ -142,23 +142,25 @@ _SH_BAND = (math.pi, 2.0 * math.pi / 3.0, 2.0 * math.pi / 3.0, 2.0 * math.pi / 3
 ) * 5
 
 
+def _sh9_planes(direction: Float[Array, "... 3"]) -> list[Array]:
+    """Return the 9 real SH basis functions at unit ``direction`` as separate arrays."""
+    x, y, z = direction[..., 0], direction[..., 1], direction[..., 2]
+    return [
+        jnp.full_like(x, _SH_C0),
+        _SH_C1 * y,
+        _SH_C1 * z,
+        _SH_C1 * x,
+        _SH_C2 * x * y,
+        _SH_C2 * y * z,
+        _SH_C3 * (3.0 * z * z - 1.0),
+        _SH_C2 * x * z,
+        _SH_C4 * (x * x - y * y),
+    ]
+
+
 def sh9_basis(direction: Float[Array, "... 3"]) -> Float[Array, "... 9"]:
     """Return the 9 real spherical-harmonic basis functions at unit ``direction``."""
-    x, y, z = direction[..., 0], direction[..., 1], direction[..., 2]
-    return jnp.stack(
-        [
-            jnp.full_like(x, _SH_C0),
-            _SH_C1 * y,
-            _SH_C1 * z,
-            _SH_C1 * x,
-            _SH_C2 * x * y,
-            _SH_C2 * y * z,
-            _SH_C3 * (3.0 * z * z - 1.0),
-            _SH_C2 * x * z,
-            _SH_C4 * (x * x - y * y),
-        ],
-        axis=-1,
-    )
+    return jnp.stack(_sh9_planes(direction), axis=-1)
 
 
 def sh9_from_env(env: Float[Array, "H W 3"]) -> Float[Array, "9 3"]:
@@ -174,4 +176,9 @@ def sh9_irradiance(coefficients: Float[Array, "9 3"], normal: Float[Array, "... 
     for any radiance (Ramamoorthi and Hanrahan), exact for a constant sky (``E = pi L``).
     """
     band = jnp.asarray(_SH_BAND, normal.dtype)
-    return sh9_basis(normal) @ (coefficients * band[:, None])
+    weights = coefficients * band[:, None]  # (9, 3)
+    basis = _sh9_planes(normal)
+    # Written out on separate planes: a (..., 9) x (9, 3) product is a library matmul call on
+    # CPU, slower than 27 fused multiply-adds and unfusable with the shading around it.
+    channels = [sum(basis[k] * weights[k, c] for k in range(9)) for c in range(weights.shape[1])]
+    return jnp.stack(channels, axis=-1)
