@@ -1,0 +1,195 @@
+"""Synthetic frames with our own JAX renderer: geometry buffers for ground truth, fast images.
+
+Ground truth that is about geometry (masks, per-pixel normals, which triangle is seen) is
+always computed here, at pixel centres, whatever renders the images. ``--renderer
+sunstage`` also shades the images here (Blinn-Phong sun with a soft shadow map, SH9 sky,
+background looked up in the sky map), which is fast and good for unit tests, but is the
+fit's own image model: benchmark captures are rendered with Mitsuba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from renderer.antialias import antialias
+from renderer.geometry import (
+    displaced_normals,
+    displacement_gradient,
+    safe_normalize,
+    triangle_neighbors,
+    uv_tangents,
+    vertex_normals,
+)
+from renderer.interpolate import interpolate, sample_texture
+from renderer.rasterize import rasterize, tile_count
+from renderer.shading import blinn_phong, sh9_irradiance
+from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
+
+# Regions that are not skin: the evaluation ignores them (mask value 128).
+IGNORE_REGIONS = ("eyes", "eyebrows", "scalp", "mouth_interior", "eye_sockets")
+SHADOW_RESOLUTION = 1024
+
+
+def face_mask_values(model) -> np.ndarray:
+    """Return ``(F,)`` uint8: 255 for skin triangles, 128 for the ignored regions."""
+    values = np.full(model.faces.shape[0], 255, np.uint8)
+    for name in IGNORE_REGIONS:
+        if name in model.region_names:
+            values[np.asarray(model.region(name))] = 128
+    return values
+
+
+def _ray_directions(camera) -> jnp.ndarray:
+    """Return ``(H, W, 3)`` world directions of the rays through the pixel centres."""
+    rows, cols = jnp.meshgrid(
+        jnp.arange(camera.height, dtype=jnp.float32) + 0.5,
+        jnp.arange(camera.width, dtype=jnp.float32) + 0.5,
+        indexing="ij",
+    )
+    local = jnp.stack(
+        [(cols - camera.cx) / camera.fx, (rows - camera.cy) / camera.fy, jnp.ones_like(rows)], -1
+    )
+    world = local @ camera.world_to_camera[:3, :3]  # R^T applied to row vectors
+    return safe_normalize(world)
+
+
+def env_lookup(env: jnp.ndarray, directions: jnp.ndarray) -> jnp.ndarray:
+    """Return bilinear radiance of a lat-long map (our convention) along ``directions``."""
+    theta = jnp.arccos(jnp.clip(directions[..., 1], -1.0, 1.0))
+    phi = jnp.mod(jnp.arctan2(directions[..., 0], -directions[..., 2]), 2.0 * math.pi)
+    uv = jnp.stack([phi / (2.0 * math.pi), 1.0 - theta / math.pi], -1)
+    return sample_texture(env, uv)
+
+
+class JaxHead:
+    """Our renderer set up for one subject: call :meth:`gbuffer` and :meth:`shade`."""
+
+    def __init__(self, model, subject, *, width: int, height: int):
+        self.width, self.height = width, height
+        self.faces = jnp.asarray(model.faces)
+        self.uv_faces = jnp.asarray(model.uv_faces)
+        self.uvs = jnp.asarray(model.uvs)
+        self.neighbors = jnp.asarray(triangle_neighbors(np.asarray(model.faces)))
+        self.mask_values = jnp.asarray(face_mask_values(model).astype(np.int32))
+        self.albedo = jnp.asarray(subject.albedo)
+        self.maps = jnp.asarray(np.stack([subject.specular, subject.shininess], -1))
+        self.displacement_grad = displacement_gradient(jnp.asarray(subject.displacement))
+        self.max_tiles = 0
+        self.shadow_tiles = 0
+        self._gbuffer = jax.jit(self._gbuffer_impl, static_argnames=("budget", "use_maps"))
+        self._shade = jax.jit(
+            self._shade_impl, static_argnames=("budget", "shadow_budget", "use_maps")
+        )
+
+    def _budgets(self, camera, verts, sun_dir=None) -> tuple[int, int]:
+        pos_h, _ = camera.project(jnp.asarray(verts))
+        need = int(tile_count(pos_h, self.faces, camera.resolution))
+        if need > self.max_tiles:
+            self.max_tiles = int(need * 1.3) + 256
+        if sun_dir is not None:
+            shadow_need = int(
+                shadow_tile_count(
+                    jnp.asarray(verts), self.faces, jnp.asarray(sun_dir, jnp.float32),
+                    resolution=SHADOW_RESOLUTION,
+                )
+            )  # fmt: skip
+            if shadow_need > self.shadow_tiles:
+                self.shadow_tiles = int(shadow_need * 1.3) + 256
+        return self.max_tiles, self.shadow_tiles
+
+    def _surface(self, camera, verts, budget, use_maps):
+        pos_h, depth = camera.project(verts)
+        fragments = rasterize(
+            pos_h, depth, self.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
+        )
+        base = safe_normalize(interpolate(vertex_normals(verts, self.faces), fragments, self.faces))
+        uv = interpolate(self.uvs, fragments, self.uv_faces)
+        points = interpolate(verts, fragments, self.faces)
+        normal = base
+        if use_maps:
+            dp_du, dp_dv = uv_tangents(verts, self.faces, self.uvs, self.uv_faces)
+            grad = sample_texture(self.displacement_grad, uv)
+            normal = displaced_normals(
+                base,
+                interpolate(dp_du, fragments, self.uv_faces),
+                interpolate(dp_dv, fragments, self.uv_faces),
+                grad,
+            )
+        return fragments, pos_h, normal, uv, points
+
+    def _gbuffer_impl(self, camera, verts, *, budget, use_maps):
+        fragments, _, normal, _, points = self._surface(camera, verts, budget, use_maps)
+        covered = fragments.mask
+        values = self.mask_values[jnp.maximum(fragments.triangle_id, 0)]
+        mask = jnp.where(covered, values, 0)
+        # Pixels on the silhouette see head and background: ignore them.
+        inside = covered
+        ring = jnp.zeros_like(covered)
+        for axis in (0, 1):
+            for shift in (1, -1):
+                ring = ring | (jnp.roll(inside, shift, axis=axis) != inside)
+        mask = jnp.where(ring, 128, mask)
+        return {
+            "triangle_id": fragments.triangle_id,
+            "mask": mask.astype(jnp.uint8),
+            "normal": jnp.where(covered[..., None], normal, 0.0),
+            "points": points,
+            "overflow": fragments.overflow,
+        }
+
+    def gbuffer(self, camera, verts, *, use_maps: bool = True) -> dict:
+        """Return NumPy ``triangle_id``, ``mask`` (uint8), world ``normal`` and ``points``."""
+        budget, _ = self._budgets(camera, verts)
+        out = self._gbuffer(camera, jnp.asarray(verts), budget=budget, use_maps=use_maps)
+        result = {k: np.asarray(v) for k, v in out.items()}
+        assert not result.pop("overflow"), "tile budget overflow"
+        return result
+
+    def _shade_impl(
+        self, camera, verts, sun_dir, sun_rgb, sky_sh9, background_env, *,
+        budget, shadow_budget, use_maps,
+    ):  # fmt: skip
+        fragments, pos_h, normal, uv, points = self._surface(camera, verts, budget, use_maps)
+        albedo = sample_texture(self.albedo, uv)
+        maps = sample_texture(self.maps, uv)
+        k_s = maps[..., 0] if use_maps else jnp.zeros_like(maps[..., 0])
+        view = camera.view_directions(points)
+        shadow = shadow_map(
+            verts, self.faces, sun_dir, resolution=SHADOW_RESOLUTION,
+            neighbors=self.neighbors, cull_backfaces=True, max_tiles=shadow_budget,
+        )  # fmt: skip
+        visibility = sun_visibility(points, shadow, sharpness=20000.0, bias=0.01)[..., None]
+        shape = normal.shape
+        diffuse, specular = blinn_phong(
+            albedo, k_s, maps[..., 1], normal, view,
+            jnp.broadcast_to(sun_dir[None, None, :], shape),
+            jnp.broadcast_to(sun_rgb[None, None, :], shape),
+        )  # fmt: skip
+        sky = albedo / math.pi * sh9_irradiance(sky_sh9, normal)
+        radiance = visibility * (diffuse + specular) + sky
+        background = env_lookup(background_env, _ray_directions(camera))
+        image = jnp.where(fragments.mask[..., None], radiance, background)
+        image = antialias(image, fragments, pos_h, self.faces, self.neighbors)
+        return image, visibility[..., 0], fragments.overflow | shadow.overflow
+
+    def shade(
+        self, camera, verts, sun_dir, sun_rgb, sky_sh9, background_env, *, use_maps: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(linear image (H, W, 3), sun visibility (H, W))`` of one frame.
+
+        ``sun_rgb`` zero turns the sun off; ``sky_sh9`` is ``(9, 3)`` radiance coefficients;
+        ``background_env`` the lat-long map seen behind the head.
+        """
+        sun_dir = jnp.asarray(sun_dir, jnp.float32)
+        budget, shadow_budget = self._budgets(camera, verts, sun_dir)
+        image, visibility, overflow = self._shade(
+            camera, jnp.asarray(verts), sun_dir, jnp.asarray(sun_rgb, jnp.float32),
+            jnp.asarray(sky_sh9, jnp.float32), jnp.asarray(background_env, jnp.float32),
+            budget=budget, shadow_budget=shadow_budget, use_maps=use_maps,
+        )  # fmt: skip
+        assert not bool(overflow), "tile budget overflow"
+        return np.asarray(image), np.asarray(visibility)
