@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-BENCHMARKS = ("model", "render")
+BENCHMARKS = ("model", "render", "synth")
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 

@@ -1,0 +1,197 @@
+"""Typed, frozen fit configurations loaded from TOML (``fit_configs/*.toml``).
+
+A config is a tree of frozen dataclasses. Loading checks every key and type: an unknown
+key is an error that names the valid ones, so a typo never silently falls back to a
+default. The resolved config (defaults filled in) is written beside every output with
+:func:`save_config`, which :func:`load_config` reads back unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Literal
+
+from sunstage.errors import SunstageError
+from sunstage.io import write_text
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "fit_configs"
+
+
+class ConfigError(SunstageError):
+    """A config file has an unknown key, a wrong type or an impossible value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """Which optimiser runs a stage, and when it stops."""
+
+    method: Literal["levenberg_marquardt", "gauss_newton", "bfgs", "adam"] = "levenberg_marquardt"
+    max_steps: int = 100
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    learning_rate: float = 1e-2  # Adam only
+
+    def __post_init__(self):
+        if self.max_steps < 1:
+            raise ConfigError(f"solver.max_steps must be at least 1, got {self.max_steps}")
+        if self.rtol <= 0 or self.atol <= 0 or self.learning_rate <= 0:
+            raise ConfigError("solver.rtol, solver.atol and solver.learning_rate must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class CoarseConfig:
+    """The coarse stage: head pose, shared identity and scale, per-frame expression."""
+
+    free: tuple[str, ...] = (
+        "face.identity",
+        "face.log_scale",
+        "frames.rotation",
+        "frames.translation",
+        "frames.expression",
+    )
+    landmark_sigma_px: float = 1.5
+    robust_threshold_px: float = 4.0
+    use_jawline: bool = False
+    identity_prior_weight: float = 1.0
+    expression_prior_weight: float = 3.0
+    expression_smoothness_weight: float = 3.0
+    inter_ocular_m: float = 0.063
+    rounds: int = 6  # alternations of per-frame and shared-face solves
+    solver: SolverConfig = SolverConfig()
+
+    def __post_init__(self):
+        if self.landmark_sigma_px <= 0 or self.robust_threshold_px <= 0:
+            raise ConfigError("coarse.landmark_sigma_px and robust_threshold_px must be positive")
+        if self.inter_ocular_m <= 0:
+            raise ConfigError("coarse.inter_ocular_m must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Everything a fit reads; one table per stage."""
+
+    name: str = "default"
+    coarse: CoarseConfig = CoarseConfig()
+
+
+def _convert(kind, value, where: str):
+    """Return ``value`` checked (and converted) against the annotation ``kind``."""
+    origin = typing.get_origin(kind)
+    if dataclasses.is_dataclass(kind):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} must be a table, got {value!r}")
+        return from_dict(kind, value, where)
+    if origin is Literal:
+        if value not in typing.get_args(kind):
+            choices = ", ".join(repr(c) for c in typing.get_args(kind))
+            raise ConfigError(f"{where} must be one of {choices}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        item = typing.get_args(kind)[0]
+        return tuple(_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(kind)
+        if value is None and type(None) in options:
+            return None
+        for option in options:
+            if option is not type(None):
+                return _convert(option, value, where)
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config annotation {kind!r} at {where}")
+
+
+def from_dict(cls, data: dict, where: str = ""):
+    """Return an instance of the config dataclass ``cls`` from a (TOML) dict."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ConfigError(
+            f"unknown config key{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(prefix + k for k in unknown)}; valid keys here: {', '.join(names)}"
+        )
+    values = {
+        key: _convert(hints[key], value, f"{where}.{key}" if where else key)
+        for key, value in data.items()
+    }
+    return cls(**values)
+
+
+def load_config(name_or_path: str | Path) -> FitConfig:
+    """Return the ``FitConfig`` of a TOML file, or of ``fit_configs/NAME.toml`` by name."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = CONFIG_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
+        raise ConfigError(f"no config file {path}; built-in configs: {known}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path} is not valid TOML: {error}") from error
+    data.setdefault("name", path.stem)
+    try:
+        return from_dict(FitConfig, data)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def to_toml(config) -> str:
+    """Return the TOML text of a config dataclass tree (every field, defaults included)."""
+    lines: list[str] = []
+
+    def emit(node, table: str):
+        scalars = [
+            (f.name, getattr(node, f.name))
+            for f in dataclasses.fields(node)
+            if not dataclasses.is_dataclass(getattr(node, f.name))
+        ]
+        if table:
+            lines.append(f"\n[{table}]")
+        lines.extend(f"{key} = {_toml_value(value)}" for key, value in scalars)
+        for f in dataclasses.fields(node):
+            child = getattr(node, f.name)
+            if dataclasses.is_dataclass(child):
+                emit(child, f"{table}.{f.name}" if table else f.name)
+
+    emit(config, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def save_config(config: FitConfig, path: Path) -> None:
+    """Write the resolved ``config`` as TOML, atomically (reloadable by :func:`load_config`)."""
+    write_text(path, to_toml(config))

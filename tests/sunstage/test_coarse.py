@@ -1,0 +1,100 @@
+"""Coarse fit on synthetic landmarks: PnP initialisation and the block LM solve."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from renderer.camera import look_at_gl, pinhole_from_c2w_gl
+from sunstage.coarse import (
+    LandmarkObservations,
+    _pseudo_huber,
+    coarse_fit,
+    project_landmarks,
+    stack_cameras,
+)
+from sunstage.config import CoarseConfig, SolverConfig
+from sunstage.params import CoarseParams, FaceParams, FrameParams, rotation_matrix
+
+
+@pytest.fixture(scope="module")
+def model():
+    from morphable import load_builtin
+
+    return load_builtin()
+
+
+def _rig(model, count, rng, expression_scale=0.0):
+    """Return ``(truth, cameras)``: a head turning with the phone about world +y."""
+    size, focal = 224, 1.8 * 224
+    cameras, rotations, translations = [], [], []
+    for i in range(count):
+        yaw = 2 * np.pi * i / count
+        turn = np.asarray(rotation_matrix(jnp.array([0.0, yaw, 0.0])))
+        head = np.array([0.0, 1.6, 0.0]) + rng.normal(0, 0.003, 3)
+        target = head + turn @ np.array([0.0, 0.03, 0.0])
+        eye = head + turn @ np.array([0.0, 0.03, 0.45])
+        c2w = look_at_gl(
+            jnp.asarray(eye, jnp.float32), jnp.asarray(target, jnp.float32), jnp.array([0, 1.0, 0])
+        )
+        cameras.append(pinhole_from_c2w_gl(c2w, focal, focal, size / 2, size / 2, size, size))
+        rotations.append(np.array([0.0, yaw, 0.0]) + rng.normal(0, 0.03, 3))
+        translations.append(head)
+    expression = np.clip(rng.normal(0, expression_scale, (count, model.n_expression)), 0, 1)
+    truth = CoarseParams(
+        FaceParams(jnp.zeros(model.n_identity), jnp.asarray(0.0)),
+        FrameParams(
+            jnp.asarray(np.array(rotations), jnp.float32),
+            jnp.asarray(np.array(translations), jnp.float32),
+            jnp.asarray(expression, jnp.float32),
+        ),
+    )
+    return truth, stack_cameras(cameras)
+
+
+def _rotation_error_deg(a, b):
+    relative = jnp.swapaxes(rotation_matrix(a), -1, -2) @ rotation_matrix(b)
+    cosine = (jnp.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(np.asarray(cosine), -1.0, 1.0)))
+
+
+def test_noiseless_mean_shape_is_recovered(model):
+    rng = np.random.default_rng(0)
+    truth, cameras = _rig(model, 8, rng)
+    landmarks = project_landmarks(model, truth, cameras)
+    observations = LandmarkObservations(landmarks, jnp.ones(8, bool), cameras, jnp.arange(8))
+    # The scale prior is the model's own inter-ocular distance, so PnP starts near the truth.
+    config = CoarseConfig(rounds=3, solver=SolverConfig(max_steps=30))
+    fit = coarse_fit(model, observations, config)
+    assert np.nanmax(np.asarray(fit.landmark_rmse_px)) < 0.5
+    errors = _rotation_error_deg(fit.params.frames.rotation, truth.frames.rotation)
+    assert errors.max() < 1.0
+    assert np.isfinite(np.asarray(fit.params.face.identity)).all()
+
+
+def test_frames_without_landmarks_and_frozen_parameters(model):
+    rng = np.random.default_rng(1)
+    truth, cameras = _rig(model, 6, rng)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 1.0, (6, 68, 2)), jnp.float32
+    )
+    valid = jnp.array([True, True, False, True, True, True])
+    observations = LandmarkObservations(landmarks, valid, cameras, jnp.arange(6))
+    config = CoarseConfig(
+        free=("frames.rotation", "frames.translation"), rounds=2, solver=SolverConfig(max_steps=20)
+    )
+    fit = coarse_fit(model, observations, config)
+    # Frozen leaves keep their initial values; the frame without landmarks reports NaN.
+    assert float(jnp.abs(fit.params.frames.expression).max()) == 0.0
+    assert float(jnp.abs(fit.params.face.identity).max()) == 0.0
+    rmse = np.asarray(fit.landmark_rmse_px)
+    assert np.isnan(rmse[2]) and np.nanmax(rmse) < 3.0
+
+
+def test_robust_residual_is_smooth_at_zero():
+    values, grads = jax.vmap(jax.value_and_grad(lambda r: _pseudo_huber(r, 2.0)))(
+        jnp.array([0.0, 1e-6, 1.0, 50.0])
+    )
+    assert np.isfinite(np.asarray(grads)).all()
+    np.testing.assert_allclose(float(grads[0]), 1.0, rtol=1e-6)
+    assert float(values[3]) < 50.0 / 2  # outliers grow like sqrt(|r|), not |r|
