@@ -1,6 +1,7 @@
 """Rendering synthetic frames with Mitsuba 3: the independent, physically based reference.
 
-Conversions (the same as ``tests/renderer/mitsuba_reference.py``, where each is tested):
+Conversions (``tests/renderer/mitsuba_reference.py`` builds its scenes with these, and
+``tests/renderer/test_mitsuba.py`` tests each one):
 
 - Camera: our OpenCV camera frame to Mitsuba's ``perspective`` sensor (+x left, +y up,
   looking down +z) is a half turn about z: ``to_world = c2w_cv @ diag(-1, -1, 1, 1)``;
@@ -236,7 +237,7 @@ class MitsubaHead:
         _fill(params, "head.vertex_positions", np.asarray(verts, np.float32)[self.vertex_of])
         _fill(params, "head.vertex_normals", np.asarray(normals, np.float32)[self.vertex_of])
         params.update()
-        sensor = mi.load_dict(_sensor_from_camera(camera))
+        sensor = mi.load_dict(sensor_from_camera(camera))
         image = mi.render(scene, sensor=sensor, spp=spp, seed=seed)
         return np.array(image, dtype=np.float32)[..., :3]
 
@@ -266,7 +267,8 @@ def _fill(params, key: str, values: np.ndarray) -> None:
     params[key] = type(params[key])(np.ascontiguousarray(values).ravel())
 
 
-def _sensor_from_camera(camera) -> dict:
+def sensor_from_camera(camera) -> dict:
+    """Return a Mitsuba ``perspective`` sensor dict equal to a :class:`PinholeCamera`."""
     w2c = np.asarray(camera.world_to_camera, np.float64)
     c2w = np.eye(4)
     c2w[:3, :3] = w2c[:3, :3].T

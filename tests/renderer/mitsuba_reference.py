@@ -28,44 +28,12 @@ libLLVM crashes the interpreter rather than raising.
 
 from __future__ import annotations
 
-import functools
-import subprocess
-import sys
-
 import numpy as np
 
-_LLVM_PROBE = (
-    "import mitsuba as mi; mi.set_variant('llvm_ad_rgb'); "
-    "import numpy as np; "
-    "s = mi.load_dict({'type': 'scene', 'sensor': {'type': 'perspective', "
-    "'film': {'type': 'hdrfilm', 'width': 4, 'height': 4}}, 'integrator': {'type': 'direct'}}); "
-    "np.asarray(mi.render(s, spp=1))"
-)
-
-
-@functools.cache
-def set_variant() -> str:
-    """Return the Mitsuba variant now selected: ``llvm_ad_rgb``, else ``scalar_rgb``."""
-    import mitsuba as mi
-
-    probe = subprocess.run(
-        [sys.executable, "-c", _LLVM_PROBE], capture_output=True, timeout=120, check=False
-    )
-    variant = "llvm_ad_rgb" if probe.returncode == 0 else "scalar_rgb"
-    mi.set_variant(variant)
-    return variant
-
-
-def _mi():
-    import mitsuba as mi
-
-    set_variant()
-    return mi
-
-
-def _fill(params, key: str, values: np.ndarray) -> None:
-    """Write a flat buffer of the variant's own type (``llvm`` array or scalar ``ArrayX``)."""
-    params[key] = type(params[key])(np.ascontiguousarray(values).ravel())
+# The variant choice, buffer filling, sensor and sun conversions are the library's (the
+# synthetic-capture renderer uses them too); these tests are what validate them.
+from sunstage.synth.mitsuba_render import _fill, _mi, sensor_from_camera, sun_emitter
+from sunstage.synth.mitsuba_render import set_variant as set_variant
 
 
 def mesh(
@@ -103,46 +71,12 @@ def mesh(
 
 def sensor(camera) -> dict:
     """Return a Mitsuba ``perspective`` sensor dict equal to a :class:`PinholeCamera`."""
-    mi = _mi()
-    width, height = camera.width, camera.height
-    fx, fy = float(camera.fx), float(camera.fy)
-    if abs(fx - fy) > 1e-6 * fx:
-        raise ValueError(f"Mitsuba's perspective sensor needs square pixels, got fx={fx}, fy={fy}")
-    w2c = np.asarray(camera.world_to_camera, np.float64)
-    rotation, translation = w2c[:3, :3], w2c[:3, 3]
-    c2w_cv = np.eye(4)
-    c2w_cv[:3, :3] = rotation.T
-    c2w_cv[:3, 3] = -rotation.T @ translation
-    to_world = c2w_cv @ np.diag([-1.0, -1.0, 1.0, 1.0])
-    return {
-        "type": "perspective",
-        "fov_axis": "x",
-        "fov": float(np.degrees(2.0 * np.arctan(0.5 * width / fx))),
-        "principal_point_offset_x": (0.5 * width - float(camera.cx)) / width,
-        "principal_point_offset_y": (0.5 * height - float(camera.cy)) / height,
-        "near_clip": 1e-3,
-        "far_clip": 1e3,
-        "to_world": mi.ScalarTransform4f(to_world.tolist()),
-        "film": {
-            "type": "hdrfilm",
-            "width": width,
-            "height": height,
-            "rfilter": {"type": "box"},
-            "pixel_format": "rgb",
-        },
-        "sampler": {"type": "independent"},
-    }
+    return sensor_from_camera(camera)
 
 
 def sun(light_dir, light_rgb) -> dict:
     """Return a ``directional`` emitter dict for our sun (``light_dir`` points to the sun)."""
-    direction = -np.asarray(light_dir, np.float64)
-    direction = direction / np.linalg.norm(direction)
-    return {
-        "type": "directional",
-        "direction": direction.tolist(),
-        "irradiance": {"type": "rgb", "value": [float(c) for c in light_rgb]},
-    }
+    return sun_emitter(light_dir, light_rgb)
 
 
 def sky(radiance) -> dict:
