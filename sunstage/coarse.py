@@ -1,12 +1,15 @@
 """Coarse fit: head pose, shared identity and scale, per-frame expression, from landmarks.
 
-The paper's first stage runs Adam for 2,000 epochs. Here it is a nonlinear least-squares
-problem solved with Levenberg-Marquardt (optimistix). Its Jacobian for 200 frames has ~12k
-columns but is block-sparse (each frame's residuals touch its own pose and expression plus
-the shared identity and scale), so the solve alternates vmapped dense per-frame LM solves
-with a dense LM solve of the shared unknowns (block coordinate descent). A joint solve with
-a dense QR took 70 s for 20 frames; matrix-free CG on the joint normal equations did not
-converge within 400 iterations (the scale/depth direction is nearly flat).
+The paper's first stage runs Adam for 2,000 epochs. Here it is one nonlinear least-squares
+problem solved by Levenberg-Marquardt, written here rather than taken from optimistix
+because the solve must exploit the problem's block structure: each frame's residuals touch
+only its own pose and expression plus the ~80 shared unknowns (identity, scale). Each step
+eliminates the per-frame blocks of the normal equations (vmapped Cholesky of ~58x58
+blocks) and solves the Schur complement in the shared unknowns exactly. Measured on 20
+frames: optimistix LM with dense QR took 70 s (the Jacobian has 1,241 columns; 11,681 for
+200 frames), matrix-free CG on the joint normal equations did not converge in 400
+iterations, alternating per-frame and shared solves stalled at 4-5 degrees of rotation
+error; the Schur step reaches the dense solution's accuracy in 7.7 s.
 
 Status: landmarks and priors only. The silhouette term, focal refinement, the paper's Adam
 schedule for comparison, checkpoints and the ``sunstage fit --stage coarse`` command are
@@ -29,7 +32,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from renderer.camera import PinholeCamera, rigid_inverse
@@ -74,7 +76,7 @@ class CoarseFit(eqx.Module):
             frames without landmarks).
         valid: ``(N,)`` frames that took part.
         result: "successful" when every solve converged, else what stopped early.
-        steps: rounds of block coordinate descent.
+        steps: Levenberg-Marquardt iterations taken.
         seconds: wall time of the solve (compilation included).
     """
 
@@ -192,29 +194,6 @@ def _pseudo_huber(r, delta):
     return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + (r / delta) ** 2)))
 
 
-def residuals(
-    params: CoarseParams, model, observations: LandmarkObservations, config: CoarseConfig
-):
-    """Return the stacked, weighted residuals of the coarse objective (a pytree)."""
-    used = jnp.asarray(fitted_landmarks(config))
-    predicted = project_landmarks(model, params, observations.cameras)[:, used]
-    error = (predicted - observations.landmarks[:, used]) / config.landmark_sigma_px
-    delta = config.robust_threshold_px / config.landmark_sigma_px
-    landmark_term = jnp.where(observations.valid[:, None, None], _pseudo_huber(error, delta), 0.0)
-    expression = params.frames.expression[observations.order]
-    return {
-        "landmarks": landmark_term,
-        "identity_prior": math.sqrt(config.identity_prior_weight) * params.face.identity,
-        "expression_prior": math.sqrt(config.expression_prior_weight) * expression,
-        "expression_smoothness": math.sqrt(config.expression_smoothness_weight)
-        * (expression[1:] - expression[:-1]),
-    }
-
-
-def _lm(config: CoarseConfig):
-    return optx.LevenbergMarquardt(rtol=config.solver.rtol, atol=config.solver.atol)
-
-
 def _frame_residuals(frame, face, previous, following, has_previous, has_following, model,
                      landmarks, valid, camera, config: CoarseConfig):  # fmt: skip
     """Return one frame's residuals with the shared face and its neighbours' expressions fixed."""
@@ -236,59 +215,150 @@ def _frame_residuals(frame, face, previous, following, has_previous, has_followi
     }
 
 
+def _flat_frames(frames: FrameParams) -> Float[Array, "N P"]:
+    return jnp.concatenate([frames.rotation, frames.translation, frames.expression], axis=1)
+
+
+def _unflat_frames(flat: Float[Array, "N P"]) -> FrameParams:
+    return FrameParams(flat[:, :3], flat[:, 3:6], flat[:, 6:])
+
+
+def _flat_face(face: FaceParams) -> Float[Array, " S"]:
+    return jnp.concatenate([face.identity, face.log_scale[None]])
+
+
+def _unflat_face(flat: Float[Array, " S"]) -> FaceParams:
+    return FaceParams(flat[:-1], flat[-1])
+
+
+def _neighbours(expression, order):
+    """Return each frame's time-neighbours' expressions and whether they exist."""
+    count = expression.shape[0]
+    rank = jnp.zeros(count, jnp.int32).at[order].set(jnp.arange(count, dtype=jnp.int32))
+    ordered = expression[order]
+    padded = jnp.concatenate([ordered[:1], ordered, ordered[-1:]])
+    return padded[rank], padded[rank + 2], rank > 0, rank < count - 1
+
+
 @eqx.filter_jit
-def _solve_frames(params: CoarseParams, frame_mask, model, observations, config: CoarseConfig):
-    """Return params with every frame's free pose/expression re-solved, frames in parallel."""
-    frames = params.frames
-    count = frames.rotation.shape[0]
-    rank = (
-        jnp.zeros(count, jnp.int32).at[observations.order].set(jnp.arange(count, dtype=jnp.int32))
+def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_centre, model,
+                observations, config: CoarseConfig):  # fmt: skip
+    """Return one Levenberg-Marquardt step solved exactly by Schur complement.
+
+    The normal equations' per-frame blocks are eliminated first (vmapped dense Cholesky of
+    ~58x58 blocks), leaving an (S x S) system in the ~80 shared unknowns. Expression
+    smoothness couples neighbouring frames; within a step each frame sees its neighbours at
+    their current values. Returns ``(frames, face, cost_before, cost_after)``.
+    """
+    previous, following, has_previous, has_following = _neighbours(
+        _unflat_frames(frames_flat).expression, observations.order
     )
-    expression_sorted = frames.expression[observations.order]
-    padded = jnp.concatenate([expression_sorted[:1], expression_sorted, expression_sorted[-1:]])
-    previous = padded[rank]
-    following = padded[rank + 2]
-    has_previous = rank > 0
-    has_following = rank < count - 1
 
-    def solve_one(frame, prev, foll, has_p, has_f, landmarks, valid, camera):
-        free, static = eqx.partition(frame, frame_mask)
+    def frame_residual(x, shared, prev, foll, has_p, has_f, landmarks, valid, camera):
+        parts = _frame_residuals(
+            FrameParams(x[:3], x[3:6], x[6:]), _unflat_face(shared), prev, foll, has_p, has_f,
+            model, landmarks, valid, camera, config,
+        )  # fmt: skip
+        return jnp.concatenate([jnp.ravel(v) for v in parts.values()])
 
-        def fn(free_frame, args):
-            return _frame_residuals(
-                eqx.combine(free_frame, static), params.face, prev, foll, has_p, has_f, model,
-                landmarks, valid, camera, config,
-            )  # fmt: skip
-
-        solution = optx.least_squares(
-            fn, _lm(config), free, max_steps=config.solver.max_steps, throw=False
+    def all_residuals(frames_x, shared):
+        per_frame = jax.vmap(frame_residual, in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0))(
+            frames_x, shared, previous, following, has_previous, has_following,
+            observations.landmarks, observations.valid, observations.cameras,
+        )  # fmt: skip
+        face = _unflat_face(shared)
+        prior = jnp.concatenate(
+            [
+                math.sqrt(config.identity_prior_weight) * face.identity,
+                ((face.log_scale - scale_centre) / config.scale_prior_sigma)[None],
+            ]
         )
-        return eqx.combine(solution.value, static), solution.result
+        return per_frame, prior
 
-    per_frame = FrameParams(frames.rotation, frames.translation, frames.expression)
-    solved, results = jax.vmap(solve_one)(
-        per_frame, previous, following, has_previous, has_following,
+    def cost(frames_x, shared):
+        per_frame, prior = all_residuals(frames_x, shared)
+        return jnp.sum(per_frame**2) + jnp.sum(prior**2)
+
+    residual, prior = all_residuals(frames_flat, face_flat)
+    jac_x, jac_s = jax.vmap(
+        jax.jacfwd(frame_residual, argnums=(0, 1)), in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0)
+    )(
+        frames_flat, face_flat, previous, following, has_previous, has_following,
         observations.landmarks, observations.valid, observations.cameras,
     )  # fmt: skip
-    return CoarseParams(face=params.face, frames=solved), results
+    # Frozen parameters: zero columns, so their step is zero.
+    jac_x = jac_x * frame_free[None, None, :]
+    jac_s = jac_s * face_free[None, None, :]
+    # The priors on the shared unknowns are linear: their Jacobian is a diagonal.
+    prior_jac_diag = jnp.concatenate(
+        [
+            jnp.full(face_flat.shape[0] - 1, math.sqrt(config.identity_prior_weight)),
+            jnp.full(1, 1.0 / config.scale_prior_sigma),
+        ]
+    ).astype(face_flat.dtype)
+    prior_jac_diag = prior_jac_diag * face_free
+
+    a = jnp.einsum("nri,nrj->nij", jac_x, jac_x)
+    b = jnp.einsum("nri,nrj->nij", jac_x, jac_s)
+    c = jnp.einsum("nri,nrj->ij", jac_s, jac_s) + jnp.diag(prior_jac_diag**2)
+    g_x = jnp.einsum("nri,nr->ni", jac_x, residual)
+    g_s = jnp.einsum("nri,nr->i", jac_s, residual) + prior_jac_diag * prior
+    # Marquardt's scaling of the damping by the diagonal keeps it unit-free; the small
+    # constant keeps frozen (all-zero) blocks invertible.
+    eye_x = jnp.eye(a.shape[-1], dtype=a.dtype)
+    a = a + damping * (a * eye_x[None] + 1e-6 * eye_x[None])
+    eye_s = jnp.eye(c.shape[0], dtype=c.dtype)
+    c = c + damping * (c * eye_s + 1e-6 * eye_s)
+    a_factor = jax.vmap(lambda m: jax.scipy.linalg.cho_factor(m)[0])(a)
+
+    def a_solve(factor, rhs):
+        return jax.scipy.linalg.cho_solve((factor, False), rhs)
+
+    a_inv_b = jax.vmap(a_solve)(a_factor, b)  # (N, P, S)
+    a_inv_g = jax.vmap(a_solve)(a_factor, g_x)  # (N, P)
+    schur = c - jnp.einsum("npi,npj->ij", b, a_inv_b)
+    rhs = g_s - jnp.einsum("npi,np->i", b, a_inv_g)
+    delta_s = -jnp.linalg.solve(schur, rhs)
+    delta_x = -(a_inv_g + jnp.einsum("npi,i->np", a_inv_b, delta_s))
+    new_frames = frames_flat + delta_x * frame_free[None]
+    new_face = face_flat + delta_s * face_free
+    return new_frames, new_face, cost(frames_flat, face_flat), cost(new_frames, new_face)
 
 
-@eqx.filter_jit
-def _solve_face(params: CoarseParams, face_mask, model, observations, config: CoarseConfig):
-    """Return params with the shared identity and scale re-solved, poses held fixed."""
-    free, static = eqx.partition(params.face, face_mask)
-
-    def fn(free_face, args):
-        face = eqx.combine(free_face, static)
-        full = residuals(CoarseParams(face=face, frames=params.frames), model, observations, config)
-        return {"landmarks": full["landmarks"], "identity_prior": full["identity_prior"]}
-
-    solution = optx.least_squares(
-        fn, _lm(config), free, max_steps=config.solver.max_steps, throw=False
+def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig):
+    """Return ``(params, converged, steps)`` from Schur-complement Levenberg-Marquardt."""
+    frames = _flat_frames(params.frames)
+    face = _flat_face(params.face)
+    frame_free = _flat_frames(
+        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.frames, params.frames)
+    )[0]
+    face_free = _flat_face(
+        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.face, params.face)
     )
-    return CoarseParams(
-        face=eqx.combine(solution.value, static), frames=params.frames
-    ), solution.result
+    scale_centre = params.face.log_scale  # the inter-ocular prior's scale, from initial_params
+    damping = 1e-3
+    converged = False
+    steps = 0
+    while steps < config.solver.max_steps:
+        steps += 1
+        new_frames, new_face, before, after = _schur_step(
+            frames, face, jnp.asarray(damping, frames.dtype), frame_free, face_free, scale_centre,
+            model, observations, config,
+        )  # fmt: skip
+        before, after = float(before), float(after)
+        if np.isfinite(after) and after < before:
+            improvement = (before - after) / max(before, 1e-30)
+            frames, face = new_frames, new_face
+            damping = max(damping / 3.0, 1e-9)
+            if improvement < config.solver.rtol:
+                converged = True
+                break
+        else:
+            damping *= 4.0
+            if damping > 1e8:
+                converged = True  # no step lowers the cost: a (local) minimum
+                break
+    return CoarseParams(face=_unflat_face(face), frames=_unflat_frames(frames)), converged, steps
 
 
 def coarse_fit(model, observations: LandmarkObservations, config: CoarseConfig) -> CoarseFit:
@@ -303,27 +373,8 @@ def coarse_fit(model, observations: LandmarkObservations, config: CoarseConfig) 
     start = time.perf_counter()
     params = initial_params(model, observations, config)
     mask = free_mask(params, config.free)
-    # Block coordinate descent: the Jacobian is block-sparse (each frame's residuals see its
-    # own pose and expression plus the shared face), so alternate a batch of small dense
-    # per-frame LM solves (vmapped) with one dense LM solve of the ~80 shared unknowns.
-    face_converged = True
-    for _ in range(config.rounds):
-        params, _ = _solve_frames(params, mask.frames, model, observations, config)
-        if any(jax.tree.leaves(mask.face)):
-            params, face_result = _solve_face(params, mask.face, model, observations, config)
-            face_converged = bool(face_result == optx.RESULTS.successful)
-    params, frame_results = _solve_frames(params, mask.frames, model, observations, config)
-    steps = config.rounds
-    frames_converged = bool(jnp.all(frame_results == optx.RESULTS.successful))
-    if frames_converged and face_converged:
-        result = "successful"
-    else:
-        stopped = [
-            name
-            for name, ok in (("per-frame", frames_converged), ("shared-face", face_converged))
-            if not ok
-        ]
-        result = f"{' and '.join(stopped)} solves stopped at max_steps"
+    params, converged, steps = _joint_lm(params, mask, model, observations, config)
+    result = "successful" if converged else "stopped at solver.max_steps before converging"
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(params)):
         raise SunstageError("the coarse fit diverged (NaN parameters); check the landmarks")
     predicted = project_landmarks(model, params, observations.cameras)

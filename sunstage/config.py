@@ -60,14 +60,16 @@ class CoarseConfig:
     expression_prior_weight: float = 3.0
     expression_smoothness_weight: float = 3.0
     inter_ocular_m: float = 0.063
-    rounds: int = 6  # alternations of per-frame and shared-face solves
+    # Adult inter-ocular distances vary by about 7%: without this prior, global scale trades
+    # against every frame's distance to the camera, which perspective barely pins down.
+    scale_prior_sigma: float = 0.07
     solver: SolverConfig = SolverConfig()
 
     def __post_init__(self):
         if self.landmark_sigma_px <= 0 or self.robust_threshold_px <= 0:
             raise ConfigError("coarse.landmark_sigma_px and robust_threshold_px must be positive")
-        if self.inter_ocular_m <= 0:
-            raise ConfigError("coarse.inter_ocular_m must be positive")
+        if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0:
+            raise ConfigError("coarse.inter_ocular_m and scale_prior_sigma must be positive")
 
 
 @dataclasses.dataclass(frozen=True)

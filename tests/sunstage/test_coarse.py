@@ -64,7 +64,7 @@ def test_noiseless_mean_shape_is_recovered(model):
     landmarks = project_landmarks(model, truth, cameras)
     observations = LandmarkObservations(landmarks, jnp.ones(8, bool), cameras, jnp.arange(8))
     # The scale prior is the model's own inter-ocular distance, so PnP starts near the truth.
-    config = CoarseConfig(rounds=3, solver=SolverConfig(max_steps=30))
+    config = CoarseConfig(solver=SolverConfig(max_steps=30))
     fit = coarse_fit(model, observations, config)
     assert np.nanmax(np.asarray(fit.landmark_rmse_px)) < 0.5
     errors = _rotation_error_deg(fit.params.frames.rotation, truth.frames.rotation)
@@ -81,7 +81,7 @@ def test_frames_without_landmarks_and_frozen_parameters(model):
     valid = jnp.array([True, True, False, True, True, True])
     observations = LandmarkObservations(landmarks, valid, cameras, jnp.arange(6))
     config = CoarseConfig(
-        free=("frames.rotation", "frames.translation"), rounds=2, solver=SolverConfig(max_steps=20)
+        free=("frames.rotation", "frames.translation"), solver=SolverConfig(max_steps=20)
     )
     fit = coarse_fit(model, observations, config)
     # Frozen leaves keep their initial values; the frame without landmarks reports NaN.
