@@ -36,29 +36,36 @@ def antialias(
             a silhouette when it has no neighbour or its neighbour faces the other way.
 
     Interior edges between triangles facing the same way are left alone, as in nvdiffrast,
-    so smooth surfaces get no spurious gradients at their triangle boundaries.
+    so smooth surfaces get no spurious gradients at their triangle boundaries. One addition:
+    where the other pixel sees background, the occluder's exit edge is blended even if it
+    is not itself a silhouette edge, because the outline of a smooth mesh lies in triangles
+    too foreshortened to cover a pixel centre (without this, a sphere's coverage had 6% of
+    its true size derivative).
     """
     faces = jnp.asarray(faces, jnp.int32)
     neighbors = jnp.asarray(neighbors, jnp.int32)
     tri_h = pos_h[faces]
     det = dot(tri_h[:, 0], jnp.cross(tri_h[:, 1], tri_h[:, 2]))
     facing = jax.lax.stop_gradient(jnp.sign(det))
-    height, width = fragments.triangle_id.shape
-    rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
-    cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
-    centres = jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), pos_h.dtype))
     tri_id = fragments.triangle_id
     depth = jax.lax.stop_gradient(fragments.depth)
 
-    # Everything about each pixel's own triangle is gathered once per pixel; a pixel pair
-    # then picks its occluder's data with a select. (Gathers, and the scatter-adds their
-    # gradients become, dominate on CPU.) Edge functions are oriented positive inside.
+    out = color
+    for axis in (0, 1):
+        out = _blend_axis(out, color, tri_id, depth, tri_h, facing, neighbors, axis)
+    return out
+
+
+def _pixel_geometry(tri_id, tri_h, facing, neighbors):
+    """Return each pixel's own triangle's inward-oriented edge functions and silhouette flags.
+
+    Works on any array of triangle ids (an image or a list of pixels). Edge functions come as
+    separate planes per coefficient: per-pixel code on (..., 3) arrays vectorises poorly.
+    """
     safe = jnp.maximum(tri_id, 0)
-    corners = tri_h[safe]  # (H, W, 3 vertices, 3)
+    corners = tri_h[safe]  # (..., 3 vertices, 3)
     sign = facing[safe][..., None]
     p0, p1, p2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
-    # Kept as separate (H, W) planes per coefficient: per-pixel code on (H, W, 3) arrays
-    # vectorises poorly on CPU.
     edge_fns = [
         tuple(c[..., 0] for c in jnp.split(sign * jnp.cross(q, r), 3, axis=-1))
         for q, r in ((p1, p2), (p2, p0), (p0, p1))
@@ -68,27 +75,35 @@ def antialias(
     # facing the other way.
     pixel_neighbors = neighbors[safe]
     silhouettes = [
-        (pixel_neighbors[..., k] < 0)
-        | (facing[jnp.maximum(pixel_neighbors[..., k], 0)] != sign[..., 0])
+        (
+            (pixel_neighbors[..., k] < 0)
+            | (facing[jnp.maximum(pixel_neighbors[..., k], 0)] != sign[..., 0]),
+            pixel_neighbors[..., k],
+        )
         for k in (1, 2, 0)
     ]
+    return edge_fns, silhouettes
 
-    # The weights depend only on geometry; colours enter once, linearly, at the end. Each
-    # pixel pair (a, b) moves a toward b by w_a and b toward a by w_b.
-    out = color
-    for axis in (0, 1):
-        a = _slice(axis, 0, -1)
-        b = _slice(axis, 1, None)
-        weight_a, weight_b = _pair_weights(
-            tri_id, depth, centres, edge_fns, silhouettes, a, b, axis
-        )
-        difference = color[b] - color[a]
-        # Padding rather than .at[].add: JAX lowers sliced updates to scatters, slow on CPU.
-        before, after = [(0, 0)] * 3, [(0, 0)] * 3
-        before[axis], after[axis] = (0, 1), (1, 0)
-        out = out + jnp.pad(weight_a[..., None] * difference, before)
-        out = out - jnp.pad(weight_b[..., None] * difference, after)
-    return out
+
+def _centres(shape, dtype):
+    rows = jnp.arange(shape[0], dtype=dtype)[:, None] + 0.5
+    cols = jnp.arange(shape[1], dtype=dtype)[None, :] + 0.5
+    return jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), dtype))
+
+
+def _blend_axis(out, color, tri_id, depth, tri_h, facing, neighbors, axis):
+    """Return ``out`` plus the blends of every pixel pair along ``axis``."""
+    edge_fns, silhouettes = _pixel_geometry(tri_id, tri_h, facing, neighbors)
+    centres = _centres(tri_id.shape, tri_h.dtype)
+    a = _slice(axis, 0, -1)
+    b = _slice(axis, 1, None)
+    weight_a, weight_b = _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis)
+    difference = color[b] - color[a]
+    # Padding rather than .at[].add: JAX lowers sliced updates to scatters, slow on CPU.
+    before, after = [(0, 0)] * 3, [(0, 0)] * 3
+    before[axis], after[axis] = (0, 1), (1, 0)
+    out = out + jnp.pad(weight_a[..., None] * difference, before)
+    return out - jnp.pad(weight_b[..., None] * difference, after)
 
 
 def _slice(axis: int, start: int, stop: int | None) -> tuple[slice, slice]:
@@ -109,13 +124,21 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
     # The occluding triangle is the one in front (any triangle is in front of background).
     a_occludes = (id_a >= 0) & ((id_b < 0) | (depth[a] <= depth[b]))
     active = differ & (jnp.where(a_occludes, id_a, id_b) >= 0)
+    id_other = jnp.where(a_occludes, id_b, id_a)
+    # Background behind the edge: the outline lies between the pixels even when the
+    # occluder's own edge is not the silhouette, because on a smooth mesh the silhouette
+    # triangles are too foreshortened to cover pixel centres (on a 9k-triangle head at 224²
+    # only ~40 outline pairs per direction had a true silhouette edge; ~400 do this way).
+    # Inside the image, only true silhouette edges count: a depth jump between neighbours is
+    # as often a steep continuous surface as an occlusion.
+    discontinuous = id_other < 0
     own = [jnp.where(a_occludes, c[a], c[b]) for c in centres]
     other = [jnp.where(a_occludes, c[b], c[a]) for c in centres]
 
     # Which edge the segment leaves the occluder through, and whether it counts, is a
     # discrete choice: make it without gradients, then differentiate one edge's crossing.
     crossings, steepness, silhouette, occluder_fns = [], [], [], []
-    for edge_fn, edge_silhouette in zip(edge_fns, silhouettes, strict=True):
+    for edge_fn, (edge_silhouette, edge_neighbor) in zip(edge_fns, silhouettes, strict=True):
         occluder_fn = [jnp.where(a_occludes, c[a], c[b]) for c in edge_fn]
         occluder_fns.append(occluder_fn)
         fixed = [jax.lax.stop_gradient(c) for c in occluder_fn]
@@ -128,7 +151,9 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
         across = jnp.abs(fixed[1 - axis])
         along = jnp.abs(fixed[axis])
         steepness.append(across > along if axis == 0 else across >= along)
-        silhouette.append(jnp.where(a_occludes, edge_silhouette[a], edge_silhouette[b]))
+        neighbor = jnp.where(a_occludes, edge_neighbor[a], edge_neighbor[b])
+        is_silhouette = jnp.where(a_occludes, edge_silhouette[a], edge_silhouette[b])
+        silhouette.append(is_silhouette | (discontinuous & (neighbor != id_other)))
     c0, c1, c2 = crossings
     first, second = (c0 <= c1) & (c0 <= c2), c1 <= c2
 

@@ -90,3 +90,28 @@ def test_interior_edges_of_a_closed_mesh_are_left_alone():
             interior &= np.roll(mask, shift, axis=axis)
     assert changed.any()
     assert not changed[interior].any()
+
+
+def _sphere_coverage(scale, verts, faces, neighbors, camera, slots):
+    pos_h, depth = camera.project(verts * scale)
+    fragments = rasterize(
+        pos_h, depth, faces, camera.resolution, cull_backfaces=True, max_tiles=slots
+    )
+    hard = fragments.mask[..., None].astype(jnp.float32)
+    return antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
+
+
+def test_smooth_closed_outline_moves_with_the_vertices():
+    """A finely tessellated sphere: its outline triangles cover no pixel centres, yet the
+    coverage's derivative with respect to its size is the area's (2 A / s)."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    verts = jnp.asarray(sphere.vertices, jnp.float32)
+    faces = jnp.asarray(sphere.faces, jnp.int32)
+    neighbors = jnp.asarray(triangle_neighbors(sphere.faces))
+    c2w = look_at_gl(jnp.array([0.0, 0.0, 0.5]), jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    camera = pinhole_from_c2w_gl(c2w, 150.0, 150.0, 32.3, 31.8, 64, 64)
+    slots = int(tile_count(camera.project(verts * 1.05)[0], faces, camera.resolution)) + 64
+    area = jax.jit(lambda s: jnp.sum(_sphere_coverage(s, verts, faces, neighbors, camera, slots)))
+    gradient = float(jax.jit(jax.grad(area))(1.0))
+    value = float(area(1.0))
+    assert abs(gradient - 2 * value) < 0.15 * 2 * value
