@@ -46,8 +46,10 @@ class SolverConfig:
 class CoarseConfig:
     """The coarse stage: head pose, shared identity and scale, per-frame expression."""
 
+    # Identity is not freed by default: from landmarks alone it trades against head pitch
+    # (on the standard synthetic capture, freeing it took the median head-rotation error
+    # from 3.0 to 14.5 degrees). It needs the silhouette term, which is not built yet.
     free: tuple[str, ...] = (
-        "face.identity",
         "face.log_scale",
         "frames.rotation",
         "frames.translation",

@@ -1,9 +1,10 @@
 """``sunstage demo``: run what exists of the pipeline on built-in data and write a report.
 
-Today that is the built-in head model and the differentiable renderer: the head is
-rendered under a sun with soft shadows and a sky, from a turn of viewpoints, as a capture
-would see it. The synthetic capture and the fit are later stages; until they exist the
-demo says so ("no fit yet") instead of pretending.
+Today that is: the built-in head model rendered by the differentiable renderer under a sun
+with soft shadows and a sky; a small synthetic capture (Mitsuba 3) with ground truth; and
+the coarse fit of head pose, scale and expression to that capture's landmarks, scored
+against the ground truth. The photometric fit is a later stage; until it exists the demo
+says so ("no fit yet") instead of pretending.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder")
     parser.add_argument("--size", type=int, default=224, help="image size in pixels")
     parser.add_argument("--views", type=int, default=8, help="viewpoints around the head")
+    parser.add_argument(
+        "--capture-frames", type=int, default=24, help="frames of the synthetic capture (0: skip)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -119,7 +123,13 @@ def run(args: argparse.Namespace) -> int:
             write_png(out / "renders" / f"view_{index:02d}.png", image)
             progress.advance(task)
 
+    coarse = (
+        _coarse_on_synthetic(out, args.capture_frames, model, console)
+        if args.capture_frames
+        else None
+    )
     status = {
+        "coarse_fit": coarse,
         "model": model.name,
         "vertices": model.n_vertices,
         "triangles": int(faces.shape[0]),
@@ -128,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         "first_render_s_incl_compile": round(timings[0], 3),
         "views": args.views,
         "fit": None,
-        "fit_status": "no fit yet: the synthetic capture and the fitting stages are not built",
+        "fit_status": "no fit yet: the photometric fit is not built (coarse fit only)",
     }
     write_json(out / "status.json", status)
     lines = [
@@ -141,10 +151,67 @@ def run(args: argparse.Namespace) -> int:
         "",
         *[f"![view {i}](renders/view_{i:02d}.png)" for i in range(args.views)],
         "",
-        "**No fit yet**: the synthetic capture and the fitting stages are not built.",
+        *(
+            [
+                f"Coarse fit on a {coarse['frames']}-frame synthetic capture "
+                f"(`capture/`, {coarse['synth_s']} s to render): landmark RMSE "
+                f"{coarse['landmark_rmse_px_median']} px median, head-rotation error "
+                f"{coarse['rotation_error_deg_median']} deg median "
+                f"(max {coarse['rotation_error_deg_max']}), {coarse['fit_s']} s, "
+                f"{coarse['result']}.",
+                "",
+            ]
+            if coarse
+            else []
+        ),
+        "**No fit yet**: the photometric fit is not built.",
         "",
     ]
     write_text(out / "report.md", "\n".join(lines))
     console.print(f"wrote {out / 'report.md'} and {args.views} renders under {out / 'renders'}")
-    console.print("[yellow]no fit yet[/yellow]: the synthetic capture and the fit are not built")
+    console.print("[yellow]no fit yet[/yellow]: the photometric fit is not built (coarse fit only)")
     return 0
+
+
+def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dict:
+    """Render a small synthetic capture, fit the coarse stage to it, score it on the truth."""
+    import json
+
+    from sunstage.capture import load_capture
+    from sunstage.coarse import LandmarkObservations, coarse_fit, stack_cameras
+    from sunstage.config import load_config, save_config
+    from sunstage.params import rotation_matrix
+    from sunstage.synth.generate import config_for, synthesize
+
+    capture_dir = out / "capture"
+    tick = time.perf_counter()
+    with console.status(f"rendering a {frames}-frame synthetic capture (Mitsuba 3)"):
+        synthesize(config_for("tiny", frames=frames, size=128), capture_dir, model=model)
+    synth_s = time.perf_counter() - tick
+    capture = load_capture(capture_dir)
+    shots = [frame for frame in capture.frames if frame.section == "rotation"]
+    observations = LandmarkObservations(
+        landmarks=jnp.asarray(np.stack([frame.landmarks for frame in shots]), jnp.float32),
+        valid=jnp.ones(len(shots), bool),
+        cameras=stack_cameras([frame.camera() for frame in shots]),
+        order=jnp.arange(len(shots), dtype=jnp.int32),
+    )
+    config = load_config("default")
+    save_config(config, out / "fit_config.toml")
+    with console.status("coarse fit (landmarks)"):
+        fit = coarse_fit(model, observations, config.coarse)
+    truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
+    head = np.array([shot["head_to_world"] for shot in truth["frames"]])[: len(shots), :3, :3]
+    head = head / np.linalg.norm(head[:, :, 0], axis=1)[:, None, None]
+    fitted = np.asarray(rotation_matrix(fit.params.frames.rotation))
+    cosine = (np.trace(np.swapaxes(fitted, 1, 2) @ head, axis1=1, axis2=2) - 1.0) / 2.0
+    errors = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    return {
+        "frames": len(shots),
+        "synth_s": round(synth_s, 1),
+        "fit_s": round(fit.seconds, 1),
+        "result": fit.result,
+        "landmark_rmse_px_median": round(float(np.nanmedian(np.asarray(fit.landmark_rmse_px))), 2),
+        "rotation_error_deg_median": round(float(np.median(errors)), 2),
+        "rotation_error_deg_max": round(float(np.max(errors)), 2),
+    }

@@ -23,9 +23,14 @@ def test_unknown_subcommand_is_an_error(capsys):
 
 
 def test_demo_writes_renders_a_report_and_says_there_is_no_fit(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--views", "2", "--size", "64"]) == 0
+    args = ["demo", "--out", str(tmp_path), "--views", "2", "--size", "64", "--capture-frames", "6"]
+    assert main(args) == 0
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["fit"] is None and "no fit yet" in status["fit_status"]
+    coarse = status["coarse_fit"]
+    assert coarse["frames"] == 6 and coarse["landmark_rmse_px_median"] < 3.0
+    assert (tmp_path / "capture" / "transforms.json").is_file()
+    assert (tmp_path / "fit_config.toml").is_file()
     assert status["triangles"] > 8000
     renders = sorted((tmp_path / "renders").glob("view_*.png"))
     assert len(renders) == 2
