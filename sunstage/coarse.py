@@ -363,10 +363,10 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
 
 def coarse_fit(model, observations: LandmarkObservations, config: CoarseConfig) -> CoarseFit:
     """Return the ``CoarseFit`` of ``model`` to landmark observations (see module docstring)."""
-    if config.solver.method not in ("levenberg_marquardt", "gauss_newton"):
+    if config.solver.method != "levenberg_marquardt":
         raise SunstageError(
-            f"coarse.solver.method = {config.solver.method!r} is not supported for the coarse "
-            "stage yet; use levenberg_marquardt or gauss_newton"
+            f"coarse.solver.method = {config.solver.method!r} is not supported by the coarse "
+            "stage (its structured solver is Levenberg-Marquardt); use levenberg_marquardt"
         )
     if not bool(jnp.any(observations.valid)):
         raise SunstageError("no frame has landmarks: run landmark detection or provide them")

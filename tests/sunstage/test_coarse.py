@@ -98,3 +98,19 @@ def test_robust_residual_is_smooth_at_zero():
     assert np.isfinite(np.asarray(grads)).all()
     np.testing.assert_allclose(float(grads[0]), 1.0, rtol=1e-6)
     assert float(values[3]) < 50.0 / 2  # outliers grow like sqrt(|r|), not |r|
+
+
+def test_unsupported_solver_is_a_clear_error(model):
+    from sunstage.errors import SunstageError
+
+    truth, cameras = _rig(model, 2, np.random.default_rng(2))
+    observations = LandmarkObservations(
+        project_landmarks(model, truth, cameras), jnp.ones(2, bool), cameras, jnp.arange(2)
+    )
+    with pytest.raises(SunstageError, match="use levenberg_marquardt"):
+        coarse_fit(model, observations, CoarseConfig(solver=SolverConfig(method="adam")))
+    no_landmarks = LandmarkObservations(
+        observations.landmarks, jnp.zeros(2, bool), cameras, jnp.arange(2)
+    )
+    with pytest.raises(SunstageError, match="no frame has landmarks"):
+        coarse_fit(model, no_landmarks, CoarseConfig())
