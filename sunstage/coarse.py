@@ -253,6 +253,10 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
     previous, following, has_previous, has_following = _neighbours(
         _unflat_frames(frames_flat).expression, observations.order
     )
+    # The identity prior is per frame: the landmark evidence on the shared face grows with
+    # the number of frames, and so must the prior, or more frames mean less regularisation.
+    frame_count = jnp.sum(observations.valid).astype(face_flat.dtype)
+    identity_weight = jnp.sqrt(config.identity_prior_weight * frame_count)
 
     def frame_residual(x, shared, prev, foll, has_p, has_f, landmarks, valid, camera):
         parts = _frame_residuals(
@@ -269,7 +273,7 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
         face = _unflat_face(shared)
         prior = jnp.concatenate(
             [
-                math.sqrt(config.identity_prior_weight) * face.identity,
+                identity_weight * face.identity,
                 ((face.log_scale - scale_centre) / config.scale_prior_sigma)[None],
             ]
         )
@@ -292,7 +296,7 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
     # The priors on the shared unknowns are linear: their Jacobian is a diagonal.
     prior_jac_diag = jnp.concatenate(
         [
-            jnp.full(face_flat.shape[0] - 1, math.sqrt(config.identity_prior_weight)),
+            jnp.full(face_flat.shape[0] - 1, identity_weight),
             jnp.full(1, 1.0 / config.scale_prior_sigma),
         ]
     ).astype(face_flat.dtype)

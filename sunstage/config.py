@@ -46,10 +46,8 @@ class SolverConfig:
 class CoarseConfig:
     """The coarse stage: head pose, shared identity and scale, per-frame expression."""
 
-    # Identity is not freed by default: from landmarks alone it trades against head pitch
-    # (on the standard synthetic capture, freeing it took the median head-rotation error
-    # from 3.0 to 14.5 degrees). It needs the silhouette term, which is not built yet.
     free: tuple[str, ...] = (
+        "face.identity",
         "face.log_scale",
         "frames.rotation",
         "frames.translation",
@@ -58,8 +56,11 @@ class CoarseConfig:
     landmark_sigma_px: float = 1.5
     robust_threshold_px: float = 4.0
     use_jawline: bool = False
-    identity_prior_weight: float = 1.0
-    expression_prior_weight: float = 3.0
+    # From landmarks alone, identity and expression trade against head pitch: weak priors
+    # (1 for identity, 3 for expression) took the standard capture's median head-rotation
+    # error to 14.5 degrees; these (identity per frame) give 2.5 with 0.85 px landmark error.
+    identity_prior_weight: float = 1.5  # per frame with landmarks
+    expression_prior_weight: float = 30.0
     expression_smoothness_weight: float = 3.0
     inter_ocular_m: float = 0.063
     # Adult inter-ocular distances vary by about 7%: without this prior, global scale trades
