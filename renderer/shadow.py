@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 from renderer.antialias import antialias
 from renderer.camera import OrthographicCamera, light_camera
 from renderer.interpolate import sample_texture
-from renderer.rasterize import rasterize
+from renderer.rasterize import rasterize, tile_count
 
 
 class ShadowMap(eqx.Module):
@@ -78,14 +78,9 @@ def shadow_map(
             (the surface nearest the sun faces it) and half the work; leave it off for
             open or single-sided geometry.
         max_tiles, tile: passed to :func:`renderer.rasterize.rasterize` for the rendering
-            at ``resolution * supersample``.
+            at ``resolution * supersample``; :func:`shadow_tile_count` gives the budget.
     """
-    if center is None or radius is None:
-        auto_center, auto_radius = bounding_sphere(verts)
-        center = auto_center if center is None else center
-        radius = auto_radius if radius is None else radius
-    center = jax.lax.stop_gradient(jnp.asarray(center))
-    radius = jax.lax.stop_gradient(jnp.asarray(radius, verts.dtype))
+    center, radius = _framing(verts, center, radius)
     size = resolution * supersample
     fine_camera = light_camera(light_dir, center, radius, size)
     pos_h, depth = fine_camera.project(verts)
@@ -166,6 +161,19 @@ def sun_visibility(
     return visibility.reshape(shape)
 
 
+def _framing(verts, center, radius):
+    """Return the light camera's framing sphere: the given one, or the vertices' bounds.
+
+    The framing carries no gradient: it is a choice of view, not something to fit.
+    """
+    if center is None or radius is None:
+        auto_center, auto_radius = bounding_sphere(verts)
+        center = auto_center if center is None else center
+        radius = auto_radius if radius is None else radius
+    center = jax.lax.stop_gradient(jnp.asarray(center))
+    return center, jax.lax.stop_gradient(jnp.asarray(radius, verts.dtype))
+
+
 def shadow_tile_count(
     verts: Float[Array, "V 3"],
     faces: Int[Array, "F 3"],
@@ -173,13 +181,14 @@ def shadow_tile_count(
     *,
     resolution: int = 256,
     supersample: int = 1,
+    center: Float[Array, " 3"] | None = None,
+    radius: float | Float[Array, ""] | None = None,
     tile: int = 4,
 ) -> Int[Array, ""]:
-    """Return the rasterizer tile slots :func:`shadow_map` needs (pass it, plus a margin,
-    as ``max_tiles`` under ``jax.jit``)."""
-    from renderer.rasterize import tile_count
-
-    center, radius = bounding_sphere(verts)
+    """Return the rasterizer tile slots :func:`shadow_map` needs with the same arguments
+    (pass it, plus a margin, as ``max_tiles`` under ``jax.jit``). It counts every triangle,
+    so it is an upper bound when ``shadow_map`` culls back faces."""
+    center, radius = _framing(verts, center, radius)
     size = resolution * supersample
     pos_h, _ = light_camera(light_dir, center, radius, size).project(verts)
     return tile_count(pos_h, faces, (size, size), tile=tile)
