@@ -138,6 +138,12 @@ class _Pixels:
     def __init__(self) -> None:
         self.values: dict[str, np.ndarray] = {}
 
+    def get(self, key: str, path: Path, reader) -> np.ndarray:
+        """Return ``reader(path)`` as a read-only array, reading it the first time only."""
+        if key not in self.values:
+            self.values[key] = _readonly(reader(path))
+        return self.values[key]
+
 
 def _readonly(array: np.ndarray) -> np.ndarray:
     array = np.array(array)
@@ -173,17 +179,13 @@ class Frame:
 
     def image(self) -> np.ndarray:
         """Return the frame's ``(H, W, 3)`` float32 linear RGB pixels (read once, then cached)."""
-        if "image" not in self._pixels.values:
-            self._pixels.values["image"] = _readonly(read_linear_rgb(self.root / self.file_path))
-        return self._pixels.values["image"]
+        return self._pixels.get("image", self.root / self.file_path, read_linear_rgb)
 
     def mask(self) -> np.ndarray | None:
         """Return the ``(H, W)`` uint8 mask (255 skin, 128 ignore, 0 background), or None."""
         if self.mask_path is None:
             return None
-        if "mask" not in self._pixels.values:
-            self._pixels.values["mask"] = _readonly(read_mask(self.root / self.mask_path))
-        return self._pixels.values["mask"]
+        return self._pixels.get("mask", self.root / self.mask_path, read_mask)
 
     def camera(self):
         """Return the frame's :class:`renderer.camera.PinholeCamera` (internal OpenCV axes)."""
@@ -233,17 +235,13 @@ class TestFrame:
 
     def image(self) -> np.ndarray:
         """Return the ``(H, W, 3)`` float32 linear RGB pixels (read once, then cached)."""
-        if "image" not in self._pixels.values:
-            self._pixels.values["image"] = _readonly(read_linear_rgb(self.root / self.file_path))
-        return self._pixels.values["image"]
+        return self._pixels.get("image", self.root / self.file_path, read_linear_rgb)
 
     def mask(self) -> np.ndarray | None:
         """Return the ``(H, W)`` uint8 mask, or None."""
         if self.mask_path is None:
             return None
-        if "mask" not in self._pixels.values:
-            self._pixels.values["mask"] = _readonly(read_mask(self.root / self.mask_path))
-        return self._pixels.values["mask"]
+        return self._pixels.get("mask", self.root / self.mask_path, read_mask)
 
     def to_json(self, top: Intrinsics) -> dict:
         out: dict = {"file_path": self.file_path, "kind": self.kind}
