@@ -19,11 +19,6 @@ def _normalize(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _transform(matrix: Float[Array, "4 4"], points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
-    """Return ``R p + t`` for each point of ``points``."""
-    return points @ matrix[:3, :3].T + matrix[None, :3, 3]
-
-
 def rigid_inverse(transform: Float[Array, "4 4"]) -> Float[Array, "4 4"]:
     """Return the inverse of a rigid 4x4 transform (rotation and translation only)."""
     rotation_t = transform[:3, :3].T
@@ -43,7 +38,20 @@ def look_at_gl(
     return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0)
 
 
-class PinholeCamera(eqx.Module):
+class _Camera(eqx.Module):
+    """What both cameras share; subclasses hold ``world_to_camera``, ``width``, ``height``."""
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        """Return ``(H, W)``."""
+        return (self.height, self.width)
+
+    def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
+        """Return world points in the camera's OpenCV frame."""
+        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
+
+
+class PinholeCamera(_Camera):
     """A pinhole camera: intrinsics in pixels and a world-to-camera pose in OpenCV axes.
 
     Attributes:
@@ -61,19 +69,10 @@ class PinholeCamera(eqx.Module):
     height: int = eqx.field(static=True)
 
     @property
-    def resolution(self) -> tuple[int, int]:
-        """Return ``(H, W)``."""
-        return (self.height, self.width)
-
-    @property
     def center(self) -> Float[Array, " 3"]:
         """Return the camera centre in world coordinates."""
         rotation, translation = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
         return -(rotation.T @ translation)
-
-    def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
-        """Return world points in the OpenCV camera frame."""
-        return _transform(self.world_to_camera, points)
 
     def project(
         self, points: Float[Array, "N 3"]
@@ -119,7 +118,7 @@ def pinhole_from_c2w_gl(
     )
 
 
-class OrthographicCamera(eqx.Module):
+class OrthographicCamera(_Camera):
     """An orthographic camera looking along ``-light_dir``, as used for sun shadow maps.
 
     Attributes:
@@ -133,15 +132,6 @@ class OrthographicCamera(eqx.Module):
     scale: Float[Array, ""]
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
-
-    @property
-    def resolution(self) -> tuple[int, int]:
-        """Return ``(H, W)``."""
-        return (self.height, self.width)
-
-    def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
-        """Return world points in the camera's OpenCV frame."""
-        return _transform(self.world_to_camera, points)
 
     def project(
         self, points: Float[Array, "N 3"]
