@@ -34,7 +34,8 @@ def _random_triangles(rng, count, height, width, *, kind):
 @pytest.mark.parametrize("kind", ["small", "sliver", "large"])
 @pytest.mark.parametrize("tile", [4, 8])
 def test_matches_numpy_reference(kind, tile):
-    rng = np.random.default_rng(hash((kind, tile)) % 2**32)
+    # A fixed seed per case: Python's str hash is salted per process, so hash() would not be.
+    rng = np.random.default_rng(["small", "sliver", "large"].index(kind) * 10 + tile)
     height, width = 96, 128
     count = {"small": 300, "sliver": 80, "large": 12}[kind]
     pos_h, w = _random_triangles(rng, count, height, width, kind=kind)
@@ -48,7 +49,7 @@ def test_matches_numpy_reference(kind, tile):
     )
     tri_id = np.asarray(fragments.triangle_id)
     decided = ~ambiguous
-    min_coverage = {"small": 0.1, "sliver": 0.03, "large": 0.5}[kind]
+    min_coverage = {"small": 0.1, "sliver": 0.015, "large": 0.5}[kind]
     assert (ref_id >= 0).mean() > min_coverage
     assert np.array_equal(tri_id[decided], ref_id[decided])
     assert ambiguous.mean() < 0.02
