@@ -45,25 +45,82 @@ def antialias(
     faces = jnp.asarray(faces, jnp.int32)
     neighbors = jnp.asarray(neighbors, jnp.int32)
     tri_h = pos_h[faces]
-    det = dot(tri_h[:, 0], jnp.cross(tri_h[:, 1], tri_h[:, 2]))
-    facing = jax.lax.stop_gradient(jnp.sign(det))
+    facing = _facing(pos_h, faces)
     tri_id = fragments.triangle_id
     depth = jax.lax.stop_gradient(fragments.depth)
+    geometry = _pixel_geometry(tri_id, tri_h[jnp.maximum(tri_id, 0)], facing, neighbors)
 
     out = color
     for axis in (0, 1):
-        out = _blend_axis(out, color, tri_id, depth, tri_h, facing, neighbors, axis)
+        out = _blend_axis(out, color, tri_id, depth, geometry, axis)
     return out
 
 
-def _pixel_geometry(tri_id, tri_h, facing, neighbors):
+def antialias_pixels(
+    color: Float[Array, "H W C"],
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    neighbors: Int[Array, "F 3"],
+    pixels: Int[Array, " M"],
+) -> Float[Array, "M C"]:
+    """Return :func:`antialias`'s output at the flat pixel indices ``pixels`` only.
+
+    ``pixels`` index the row-major flattened image (``row * W + col``). The values equal
+    ``antialias(...).reshape(-1, C)[pixels]``, but the work, and the work of a Jacobian
+    through it, scales with ``M`` rather than the image: only the listed pixels and their
+    four neighbours are looked at. Use it where a Jacobian of a silhouette term is needed
+    (Gauss-Newton), with ``pixels`` the few hundred pixels next to the outline; elsewhere
+    :func:`antialias` leaves ``color`` unchanged anyway.
+    """
+    faces = jnp.asarray(faces, jnp.int32)
+    neighbors = jnp.asarray(neighbors, jnp.int32)
+    facing = _facing(pos_h, faces)
+    height, width = fragments.triangle_id.shape
+    flat_ids = fragments.triangle_id.reshape(-1)
+    flat_depth = jax.lax.stop_gradient(fragments.depth).reshape(-1)
+    flat_color = color.reshape(height * width, -1)
+    rows, cols = pixels // width, pixels % width
+    out = flat_color[pixels]
+    for axis, (coordinate, size) in enumerate(((rows, height), (cols, width))):
+        # Each pixel with its predecessor and successor along the axis, stacked as (3, M).
+        # Outside the image the pixel itself is used: a pair of equal triangle ids never
+        # blends, so the missing neighbour adds nothing.
+        offsets = jnp.array([-1, 0, 1], pixels.dtype)[:, None]
+        along = jnp.clip(coordinate[None] + offsets, 0, size - 1)
+        at = along * width + cols[None] if axis == 0 else rows[None] * width + along
+        tri_id = flat_ids[at]
+        corners = pos_h[faces[jnp.maximum(tri_id, 0)]]
+        geometry = _pixel_geometry(tri_id, corners, facing, neighbors)
+        x = (along if axis == 1 else cols[None]).astype(pos_h.dtype) + 0.5
+        y = (along if axis == 0 else rows[None]).astype(pos_h.dtype) + 0.5
+        centres = (x, y, jnp.ones_like(x))
+        depth = flat_depth[at]
+        own, previous, following = flat_color[at[1]], flat_color[at[0]], flat_color[at[2]]
+        # The pair (pixel, successor): the pixel is its first member.
+        weight_a, _ = _pair_weights(tri_id, depth, centres, *geometry, 1, 2, axis)
+        out = out + weight_a[:, None] * (following - own)
+        # The pair (predecessor, pixel): the pixel is its second member.
+        _, weight_b = _pair_weights(tri_id, depth, centres, *geometry, 0, 1, axis)
+        out = out - weight_b[:, None] * (own - previous)
+    return out
+
+
+def _facing(pos_h, faces):
+    """Return ``(F,)`` the sign of each triangle's orientation on screen (no gradient)."""
+    tri_h = jax.lax.stop_gradient(pos_h)[faces]
+    return jnp.sign(dot(tri_h[:, 0], jnp.cross(tri_h[:, 1], tri_h[:, 2])))
+
+
+def _pixel_geometry(tri_id, corners, facing, neighbors):
     """Return each pixel's own triangle's inward-oriented edge functions and silhouette flags.
 
-    Works on any array of triangle ids (an image or a list of pixels). Edge functions come as
-    separate planes per coefficient: per-pixel code on (..., 3) arrays vectorises poorly.
+    Works on any array of triangle ids (an image or a list of pixels); ``corners`` are the
+    ``(..., 3 vertices, 3)`` homogeneous positions of each pixel's triangle. Edge functions
+    come as separate planes per coefficient: per-pixel code on (..., 3) arrays vectorises
+    poorly.
     """
     safe = jnp.maximum(tri_id, 0)
-    corners = tri_h[safe]  # (..., 3 vertices, 3)
     sign = facing[safe][..., None]
     p0, p1, p2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
     edge_fns = [
@@ -91,10 +148,10 @@ def _centres(shape, dtype):
     return jnp.broadcast_arrays(cols, rows, jnp.ones((1, 1), dtype))
 
 
-def _blend_axis(out, color, tri_id, depth, tri_h, facing, neighbors, axis):
+def _blend_axis(out, color, tri_id, depth, geometry, axis):
     """Return ``out`` plus the blends of every pixel pair along ``axis``."""
-    edge_fns, silhouettes = _pixel_geometry(tri_id, tri_h, facing, neighbors)
-    centres = _centres(tri_id.shape, tri_h.dtype)
+    edge_fns, silhouettes = geometry
+    centres = _centres(tri_id.shape, depth.dtype)
     a = _slice(axis, 0, -1)
     b = _slice(axis, 1, None)
     weight_a, weight_b = _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis)

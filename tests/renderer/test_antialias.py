@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from renderer.antialias import antialias
+from renderer.antialias import antialias, antialias_pixels
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.geometry import triangle_neighbors
 from renderer.rasterize import rasterize, tile_count
@@ -115,3 +115,52 @@ def test_smooth_closed_outline_moves_with_the_vertices():
     gradient = float(jax.jit(jax.grad(area))(1.0))
     value = float(area(1.0))
     assert abs(gradient - 2 * value) < 0.15 * 2 * value
+
+
+def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian():
+    """A sphere in front of a tilted square (inner occlusion edges and outlines, image borders)."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    square = np.array(
+        [[-0.3, -0.3, -0.1], [0.3, -0.25, -0.12], [0.28, 0.3, -0.1], [-0.3, 0.3, -0.1]]
+    )
+    verts = np.concatenate([sphere.vertices, square])
+    start = len(sphere.vertices)
+    faces_np = np.concatenate(
+        [sphere.faces, [[start, start + 1, start + 2], [start, start + 2, start + 3]]]
+    )
+    faces = jnp.asarray(faces_np, jnp.int32)
+    neighbors = jnp.asarray(triangle_neighbors(faces_np))
+    c2w = look_at_gl(jnp.array([0.02, 0.01, 0.5]), jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    camera = pinhole_from_c2w_gl(c2w, 110.0, 110.0, 24.3, 23.8, 48, 48)
+    rng = np.random.default_rng(3)
+    color = jnp.asarray(rng.uniform(0, 1, (faces_np.shape[0] + 1, 2)), jnp.float32)
+    base = jnp.asarray(verts, jnp.float32)
+    slots = int(tile_count(camera.project(base)[0], faces, camera.resolution)) + 64
+
+    def shaded(v):
+        pos_h, depth = camera.project(v)
+        fragments = rasterize(
+            jax.lax.stop_gradient(pos_h), depth, faces, camera.resolution,
+            cull_backfaces=True, max_tiles=slots,
+        )  # fmt: skip
+        image = color[jnp.where(fragments.mask, fragments.triangle_id, faces_np.shape[0])]
+        return image, fragments, pos_h
+
+    pixels = jnp.arange(48 * 48, dtype=jnp.int32)[::7]  # includes border pixels
+
+    def dense(v):
+        image, fragments, pos_h = shaded(v)
+        return antialias(image, fragments, pos_h, faces, neighbors).reshape(-1, 2)[pixels]
+
+    def sparse(v):
+        image, fragments, pos_h = shaded(v)
+        return antialias_pixels(image, fragments, pos_h, faces, neighbors, pixels)
+
+    values_dense, values_sparse = jax.jit(dense)(base), jax.jit(sparse)(base)
+    assert float(jnp.abs(values_dense - shaded(base)[0].reshape(-1, 2)[pixels]).max()) > 0.05
+    np.testing.assert_allclose(np.asarray(values_sparse), np.asarray(values_dense), atol=1e-6)
+    direction = jnp.asarray(rng.normal(0, 1e-3, verts.shape), jnp.float32)
+    jvp_dense = jax.jit(lambda v: jax.jvp(dense, (v,), (direction,))[1])(base)
+    jvp_sparse = jax.jit(lambda v: jax.jvp(sparse, (v,), (direction,))[1])(base)
+    assert float(jnp.abs(jvp_dense).max()) > 1e-3
+    np.testing.assert_allclose(np.asarray(jvp_sparse), np.asarray(jvp_dense), atol=1e-5)
