@@ -90,19 +90,31 @@ def antialias_pixels(
         along = jnp.clip(coordinate[None] + offsets, 0, size - 1)
         at = along * width + cols[None] if axis == 0 else rows[None] * width + along
         tri_id = flat_ids[at]
-        corners = pos_h[faces[jnp.maximum(tri_id, 0)]]
-        geometry = _pixel_geometry(tri_id, corners, facing, neighbors)
+        # Every discrete choice from positions without gradients; then only the chosen
+        # edge's two vertices are differentiated (in forward mode the work of a Jacobian
+        # scales with what carries tangents).
+        corners = jax.lax.stop_gradient(pos_h)[faces[jnp.maximum(tri_id, 0)]]
+        edge_fns, silhouettes = _pixel_geometry(tri_id, corners, facing, neighbors)
         x = (along if axis == 1 else cols[None]).astype(pos_h.dtype) + 0.5
         y = (along if axis == 0 else rows[None]).astype(pos_h.dtype) + 0.5
         centres = (x, y, jnp.ones_like(x))
         depth = flat_depth[at]
         own, previous, following = flat_color[at[1]], flat_color[at[0]], flat_color[at[2]]
-        # The pair (pixel, successor): the pixel is its first member.
-        weight_a, _ = _pair_weights(tri_id, depth, centres, *geometry, 1, 2, axis)
-        out = out + weight_a[:, None] * (following - own)
-        # The pair (predecessor, pixel): the pixel is its second member.
-        _, weight_b = _pair_weights(tri_id, depth, centres, *geometry, 0, 1, axis)
-        out = out - weight_b[:, None] * (own - previous)
+        for a, b in ((1, 2), (0, 1)):  # the pairs (pixel, successor), (predecessor, pixel)
+            active, a_occludes, which = _pair_choice(
+                tri_id, depth, centres, edge_fns, silhouettes, a, b, axis
+            )
+            occluder = jnp.maximum(jnp.where(a_occludes, tri_id[a], tri_id[b]), 0)
+            # Edge function k vanishes on the edge through vertices k + 1 and k + 2.
+            first = pos_h[faces[occluder, (which + 1) % 3]]
+            second = pos_h[faces[occluder, (which + 2) % 3]]
+            coefficients = facing[occluder][:, None] * jnp.cross(first, second)
+            edge = [coefficients[:, k] for k in range(3)]
+            weight_a, weight_b = _pair_blend(edge, centres, active, a_occludes, a, b)
+            if a == 1:
+                out = out + weight_a[:, None] * (following - own)
+            else:
+                out = out - weight_b[:, None] * (own - previous)
     return out
 
 
@@ -172,9 +184,30 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
     """Return how far pixels ``a`` and ``b`` blend toward each other across their edge.
 
     ``a`` and ``b`` index the two pixels of every pair, ``axis`` is the step from ``a`` to
-    ``b`` (0: down a column, 1: along a row). As in nvdiffrast, an edge is handled only by
-    the pairs that cross it most squarely (nearly vertical edges by horizontal pairs and vice
-    versa), so no edge is blended twice.
+    ``b`` (0: down a column, 1: along a row).
+    """
+    choice = _pair_choice(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis)
+    active, a_occludes, which = choice
+    occluder_fns = [[jnp.where(a_occludes, c[a], c[b]) for c in fn] for fn in edge_fns]
+    edge = [
+        jnp.where(
+            which == 0,
+            occluder_fns[0][k],
+            jnp.where(which == 1, occluder_fns[1][k], occluder_fns[2][k]),
+        )
+        for k in range(3)
+    ]
+    return _pair_blend(edge, centres, active, a_occludes, a, b)
+
+
+def _pair_choice(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
+    """Return ``(active, a_occludes, which)`` for every pixel pair, without gradients.
+
+    ``active``: the pair blends; ``a_occludes``: pixel ``a``'s triangle is the occluder;
+    ``which``: the occluder's edge (0-2, edge functions' numbering) the segment from the
+    occluder's pixel to the other leaves it through. As in nvdiffrast, an edge is handled
+    only by the pairs that cross it most squarely (nearly vertical edges by horizontal
+    pairs and vice versa), so no edge is blended twice.
     """
     id_a, id_b = tri_id[a], tri_id[b]
     differ = id_a != id_b
@@ -192,13 +225,9 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
     own = [jnp.where(a_occludes, c[a], c[b]) for c in centres]
     other = [jnp.where(a_occludes, c[b], c[a]) for c in centres]
 
-    # Which edge the segment leaves the occluder through, and whether it counts, is a
-    # discrete choice: make it without gradients, then differentiate one edge's crossing.
-    crossings, steepness, silhouette, occluder_fns = [], [], [], []
+    crossings, steepness, silhouette = [], [], []
     for edge_fn, (edge_silhouette, edge_neighbor) in zip(edge_fns, silhouettes, strict=True):
-        occluder_fn = [jnp.where(a_occludes, c[a], c[b]) for c in edge_fn]
-        occluder_fns.append(occluder_fn)
-        fixed = [jax.lax.stop_gradient(c) for c in occluder_fn]
+        fixed = [jax.lax.stop_gradient(jnp.where(a_occludes, c[a], c[b])) for c in edge_fn]
         e_own = sum(c * x for c, x in zip(fixed, own, strict=True))  # >= 0 inside
         e_other = sum(c * x for c, x in zip(fixed, other, strict=True))
         leaving = (e_other < 0) & (e_own >= 0)
@@ -212,21 +241,26 @@ def _pair_weights(tri_id, depth, centres, edge_fns, silhouettes, a, b, axis):
         is_silhouette = jnp.where(a_occludes, edge_silhouette[a], edge_silhouette[b])
         silhouette.append(is_silhouette | (discontinuous & (neighbor != id_other)))
     c0, c1, c2 = crossings
-    first, second = (c0 <= c1) & (c0 <= c2), c1 <= c2
+    which = jnp.where((c0 <= c1) & (c0 <= c2), 0, jnp.where(c1 <= c2, 1, 2))
 
     def chosen(values):
-        return jnp.where(first, values[0], jnp.where(second, values[1], values[2]))
+        return jnp.where(which == 0, values[0], jnp.where(which == 1, values[1], values[2]))
 
     t_fixed = jnp.minimum(c0, jnp.minimum(c1, c2))
     active = active & jnp.isfinite(t_fixed) & chosen(silhouette) & chosen(steepness)
-    # The crossing of the chosen edge, differentiable in its coefficients (double where:
-    # inactive pairs divide by 1).
-    edge = [chosen([fn[k] for fn in occluder_fns]) for k in range(3)]
+    return active, a_occludes, which
+
+
+def _pair_blend(edge, centres, active, a_occludes, a, b):
+    """Return ``(weight_a, weight_b)`` from the chosen edge's coefficients ``edge`` (three
+    planes, positive inside the occluder), differentiably."""
+    own = [jnp.where(a_occludes, c[a], c[b]) for c in centres]
+    other = [jnp.where(a_occludes, c[b], c[a]) for c in centres]
     e_own = sum(c * x for c, x in zip(edge, own, strict=True))
     e_other = sum(c * x for c, x in zip(edge, other, strict=True))
+    # Double where: inactive pairs divide by 1.
     drop = jnp.where(active, e_own - e_other, 1.0)
     t = jnp.where(active, e_own / drop, 0.5)
-
     # Box filter on the segment: the occluder covers [0, t] of it (own centre at 0, other at 1).
     spill = jnp.clip(t - 0.5, 0.0, 0.5)  # occluder's share of the other pixel
     shortfall = jnp.clip(0.5 - t, 0.0, 0.5)  # background's share of the own pixel

@@ -34,6 +34,9 @@ TEST_KINDS = ("relight", "view")
 CAMERA_MODELS = ("OPENCV", "PINHOLE")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr")
 MASK_SKIN, MASK_IGNORE, MASK_BACKGROUND = 255, 128, 0
+# Head-model regions a skin mask does not count as skin: synthetic masks mark them 128, and
+# the fit's predicted skin (for mask IoU) leaves them out.
+MASK_IGNORED_REGIONS = ("eyes", "eyebrows", "scalp", "mouth_interior", "eye_sockets")
 
 _INTRINSIC_KEYS = ("w", "h", "fl_x", "fl_y", "cx", "cy")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -403,6 +406,15 @@ def read_mask(path: Path) -> np.ndarray:
     if raw.dtype != np.uint8:
         raise CaptureError(f"{path}: mask is {raw.dtype}; masks are 8-bit (255/128/0)")
     return raw
+
+
+def triangle_mask_values(model) -> np.ndarray:
+    """Return ``(F,)`` uint8 per head-model triangle: 255 skin, 128 for the ignored regions."""
+    values = np.full(model.faces.shape[0], MASK_SKIN, np.uint8)
+    for name in MASK_IGNORED_REGIONS:
+        if name in model.region_names:
+            values[np.asarray(model.region(name))] = MASK_IGNORE
+    return values
 
 
 def image_size(path: Path) -> tuple[int, int]:

@@ -11,9 +11,12 @@ frames: optimistix LM with dense QR took 70 s (the Jacobian has 1,241 columns; 1
 iterations, alternating per-frame and shared solves stalled at 4-5 degrees of rotation
 error; the Schur step reaches the dense solution's accuracy in 7.7 s.
 
-Status: landmarks and priors only. The silhouette term, focal refinement, the paper's Adam
-schedule for comparison, checkpoints and the ``sunstage fit --stage coarse`` command are
-not built yet.
+A second pass adds a silhouette term: the head's antialiased coverage, rendered at a
+reduced resolution, against the capture's skin masks (1 on skin, 0 on background). Its
+Jacobian is taken only at the outline pixels (``renderer.antialias.antialias_pixels``) and
+only through the vertices they see, and frames are rendered one at a time (``lax.map``).
+Each step evaluates cost and normal equations at the trial point in one pass, reused by
+the next step when accepted.
 
 Initialisation is per-frame PnP (``cv2.solvePnP``) of the mean shape's landmarks, with the
 scale set from an inter-ocular distance prior. Residuals: robust (pseudo-Huber) landmark
@@ -34,7 +37,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from renderer.antialias import antialias, antialias_pixels
 from renderer.camera import PinholeCamera, rigid_inverse
+from renderer.geometry import triangle_neighbors
+from renderer.rasterize import rasterize, tile_count
+from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
 from sunstage.errors import SunstageError
 from sunstage.params import (
@@ -67,6 +74,63 @@ class LandmarkObservations(eqx.Module):
     order: Array
 
 
+class MaskObservations(eqx.Module):
+    """Silhouette targets for N frames at the fit's mask resolution ``(h, w)``.
+
+    Attributes:
+        target: ``(N, h, w)`` the skin share of each pixel's known area: 1 on skin, 0 on
+            background (area-downsampled from the capture masks).
+        weight: ``(N, h, w)`` the known share (0 where the mask says ignore, and on frames
+            without a mask).
+        cameras: the frames' cameras with intrinsics scaled to ``(w, h)``, stacked.
+        neighbors: ``(F, 3)`` the head mesh's triangle adjacency (for antialiasing).
+    """
+
+    target: Float[Array, "N h w"]
+    weight: Float[Array, "N h w"]
+    cameras: PinholeCamera
+    neighbors: Array
+
+
+def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> MaskObservations:
+    """Return ``MaskObservations`` from capture masks (``(H, W)`` uint8 each, or None).
+
+    ``cameras`` are the frames' stacked cameras at the capture resolution; the targets are
+    rendered against at ``resolution`` pixels across (height in proportion).
+    """
+    width = int(resolution)
+    height = max(1, round(cameras.height * width / cameras.width))
+    targets, weights = [], []
+    for mask in masks:
+        if mask is None:
+            targets.append(np.zeros((height, width), np.float32))
+            weights.append(np.zeros((height, width), np.float32))
+            continue
+        mask = np.asarray(mask)
+        if mask.shape != (cameras.height, cameras.width):
+            raise SunstageError(
+                f"a mask is {mask.shape[1]}x{mask.shape[0]} but the frames are "
+                f"{cameras.width}x{cameras.height}"
+            )
+        skin = (mask == MASK_SKIN).astype(np.float32)
+        known = skin + (mask < MASK_IGNORE // 2).astype(np.float32)
+        skin = cv2.resize(skin, (width, height), interpolation=cv2.INTER_AREA)
+        known = cv2.resize(known, (width, height), interpolation=cv2.INTER_AREA)
+        targets.append(np.where(known > 0, skin / np.maximum(known, 1e-6), 0.0))
+        weights.append(known)
+    sx, sy = width / cameras.width, height / cameras.height
+    scaled = PinholeCamera(
+        cameras.fx * sx, cameras.fy * sy, cameras.cx * sx, cameras.cy * sy,
+        cameras.world_to_camera, width, height,
+    )  # fmt: skip
+    return MaskObservations(
+        target=jnp.asarray(np.stack(targets), jnp.float32),
+        weight=jnp.asarray(np.stack(weights), jnp.float32),
+        cameras=scaled,
+        neighbors=jnp.asarray(triangle_neighbors(np.asarray(model.faces))),
+    )
+
+
 class CoarseFit(eqx.Module):
     """Result of the coarse stage.
 
@@ -74,6 +138,8 @@ class CoarseFit(eqx.Module):
         params: the fitted ``CoarseParams``.
         landmark_rmse_px: ``(N,)`` per-frame landmark RMSE over the fitted landmarks (NaN for
             frames without landmarks).
+        mask_iou: ``(N,)`` IoU of the fitted head's skin with the capture mask's skin at the
+            capture resolution (NaN for frames without a mask, or when no masks were given).
         valid: ``(N,)`` frames that took part.
         result: "successful" when every solve converged, else what stopped early.
         steps: Levenberg-Marquardt iterations taken.
@@ -82,6 +148,7 @@ class CoarseFit(eqx.Module):
 
     params: CoarseParams
     landmark_rmse_px: Float[Array, " N"]
+    mask_iou: Float[Array, " N"]
     valid: Bool[Array, " N"]
     result: str = eqx.field(static=True)
     steps: int = eqx.field(static=True)
@@ -240,15 +307,106 @@ def _neighbours(expression, order):
     return padded[rank], padded[rank + 2], rank > 0, rank < count - 1
 
 
-@eqx.filter_jit
-def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_centre, model,
-                observations, config: CoarseConfig):  # fmt: skip
-    """Return one Levenberg-Marquardt step solved exactly by Schur complement.
+def _posed_vertices(model, face: FaceParams, frame_flat):
+    """Return one frame's ``(V, 3)`` world vertices from its flat ``[rotation, translation,
+    expression]`` parameters."""
+    verts = model.vertices(face.identity, frame_flat[6:])
+    rotation = rotation_matrix(frame_flat[:3])
+    return jnp.exp(face.log_scale) * verts @ rotation.T + frame_flat[3:6][None]
 
-    The normal equations' per-frame blocks are eliminated first (vmapped dense Cholesky of
-    ~58x58 blocks), leaving an (S x S) system in the ~80 shared unknowns. Expression
-    smoothness couples neighbouring frames; within a step each frame sees its neighbours at
-    their current values. Returns ``(frames, face, cost_before, cost_after)``.
+
+def _outline_pixels(covered, count: int):
+    """Return ``(pixels, valid, overflow)``: flat indices of the pixels next to a change of
+    coverage, the only ones antialiasing alters (padded to ``count``)."""
+    vertical = covered[1:] != covered[:-1]
+    horizontal = covered[:, 1:] != covered[:, :-1]
+    ring = (
+        jnp.pad(vertical, ((1, 0), (0, 0))) | jnp.pad(vertical, ((0, 1), (0, 0)))
+        | jnp.pad(horizontal, ((0, 0), (1, 0))) | jnp.pad(horizontal, ((0, 0), (0, 1)))
+    ).reshape(-1)  # fmt: skip
+    total = jnp.sum(ring)
+    pixels = jnp.nonzero(ring, size=count, fill_value=0)[0].astype(jnp.int32)
+    return pixels, jnp.arange(count) < total, total > count
+
+
+def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model, config,
+                max_tiles: int, outline_budget: int):  # fmt: skip
+    """Return one frame's silhouette cost and its normal-equation blocks.
+
+    The residual is ``sqrt(mask_weight * weight) * (coverage - target)`` per pixel, with the
+    antialiased coverage of the head. Only outline pixels have a derivative: their Jacobian
+    comes from :func:`antialias_pixels`, so its cost scales with the outline, not the image.
+    Returns ``(cost, overflow, (A, B, C, g_x, g_s))``, where
+    ``overflow`` is ``[tile budget exceeded, outline (or its vertices) over outline_budget]``.
+    """
+    faces = jnp.asarray(model.faces, jnp.int32)
+    verts = _posed_vertices(model, _unflat_face(face_flat), frame_flat)
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(
+        pos_h, depth, faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
+    )
+    hard = fragments.mask[..., None].astype(pos_h.dtype)
+    coverage = antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
+    scale = jnp.sqrt(config.mask_weight * weight)
+    residual = scale * (coverage - target)
+    cost = jnp.sum(residual**2)
+    pixels, valid, too_many = _outline_pixels(fragments.mask, outline_budget)
+    overflow = jnp.stack([fragments.overflow, too_many])
+    # The outline pixels' values depend only on the vertices of the triangles they and their
+    # four neighbours see. Giving tangents to just those vertices (the rest of the mesh is
+    # held fixed) makes the Jacobian's cost scale with the outline, not the mesh.
+    height, width = fragments.triangle_id.shape
+    rows, cols = pixels // width, pixels % width
+    around = jnp.stack(
+        [
+            jnp.clip(rows + dr, 0, height - 1) * width + jnp.clip(cols + dc, 0, width - 1)
+            for dr, dc in ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))
+        ]
+    )
+    seen = fragments.triangle_id.reshape(-1)[around]
+    vertex_ids = jnp.where(seen[..., None] >= 0, faces[jnp.maximum(seen, 0)], -1).reshape(-1)
+    budget = outline_budget
+    # Sorted distinct ids, -1 (background) first when present, padded with -1.
+    vertex_ids = jnp.unique(vertex_ids, size=budget + 1, fill_value=-1)
+    overflow = overflow.at[1].set(too_many | (vertex_ids[-1] >= 0))
+    vertex_ids = vertex_ids[:budget]
+    outline_scale = jnp.where(valid, scale.reshape(-1)[pixels], 0.0)
+    outline_target = target.reshape(-1)[pixels]
+    fixed_pos_h = jax.lax.stop_gradient(pos_h)
+    safe_ids = jnp.maximum(vertex_ids, 0)
+    # Unused slots scatter out of bounds, where mode="drop" discards them.
+    scatter_ids = jnp.where(vertex_ids >= 0, vertex_ids, fixed_pos_h.shape[0])
+
+    def outline_residual(x, shared):
+        face = _unflat_face(shared)
+        rest = (
+            model.template[safe_ids]
+            + jnp.tensordot(face.identity, model.identity_basis[:, safe_ids], axes=1)
+            + jnp.tensordot(x[6:], model.expression_basis[:, safe_ids], axes=1)
+        )
+        posed = jnp.exp(face.log_scale) * rest @ rotation_matrix(x[:3]).T + x[3:6][None]
+        pos_h_outline = fixed_pos_h.at[scatter_ids].set(camera.project(posed)[0], mode="drop")
+        values = antialias_pixels(hard, fragments, pos_h_outline, faces, neighbors,
+                                  pixels)[:, 0]  # fmt: skip
+        return outline_scale * (values - outline_target)
+
+    jac_x, jac_s = jax.jacfwd(outline_residual, argnums=(0, 1))(frame_flat, face_flat)
+    r = jnp.where(valid, residual.reshape(-1)[pixels], 0.0)
+    blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
+    return cost, overflow, blocks
+
+
+@eqx.filter_jit
+def _normal_equations(frames_flat, face_flat, scale_centre, model, observations, masks,
+                      config: CoarseConfig, max_tiles: int, outline_budget: int):  # fmt: skip
+    """Return ``(cost, blocks, overflow)``: the cost and Gauss-Newton normal equations at
+    the given parameters, in per-frame blocks.
+
+    ``blocks = (A (N, P, P), B (N, P, S), C (S, S), g_x (N, P), g_s (S,))`` for the ``P``
+    per-frame and ``S`` shared unknowns. Expression smoothness couples neighbouring frames;
+    each frame's block sees its neighbours at their current values. The silhouette term
+    (``masks`` not None) adds its blocks frame by frame (``lax.map``: rasterizing all frames
+    at once would hold every frame's buffers). ``overflow`` as in :func:`_mask_terms`.
     """
     previous, following, has_previous, has_following = _neighbours(
         _unflat_frames(frames_flat).expression, observations.order
@@ -265,34 +423,22 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
         )  # fmt: skip
         return jnp.concatenate([jnp.ravel(v) for v in parts.values()])
 
-    def all_residuals(frames_x, shared):
-        per_frame = jax.vmap(frame_residual, in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0))(
-            frames_x, shared, previous, following, has_previous, has_following,
-            observations.landmarks, observations.valid, observations.cameras,
-        )  # fmt: skip
-        face = _unflat_face(shared)
-        prior = jnp.concatenate(
-            [
-                identity_weight * face.identity,
-                ((face.log_scale - scale_centre) / config.scale_prior_sigma)[None],
-            ]
-        )
-        return per_frame, prior
-
-    def cost(frames_x, shared):
-        per_frame, prior = all_residuals(frames_x, shared)
-        return jnp.sum(per_frame**2) + jnp.sum(prior**2)
-
-    residual, prior = all_residuals(frames_flat, face_flat)
-    jac_x, jac_s = jax.vmap(
-        jax.jacfwd(frame_residual, argnums=(0, 1)), in_axes=(0, None, 0, 0, 0, 0, 0, 0, 0)
-    )(
-        frames_flat, face_flat, previous, following, has_previous, has_following,
+    args = (
+        previous, following, has_previous, has_following,
         observations.landmarks, observations.valid, observations.cameras,
     )  # fmt: skip
-    # Frozen parameters: zero columns, so their step is zero.
-    jac_x = jac_x * frame_free[None, None, :]
-    jac_s = jac_s * face_free[None, None, :]
+    in_axes = (0, None, 0, 0, 0, 0, 0, 0, 0)
+    residual = jax.vmap(frame_residual, in_axes=in_axes)(frames_flat, face_flat, *args)
+    jac_x, jac_s = jax.vmap(jax.jacfwd(frame_residual, argnums=(0, 1)), in_axes=in_axes)(
+        frames_flat, face_flat, *args
+    )
+    face = _unflat_face(face_flat)
+    prior = jnp.concatenate(
+        [
+            identity_weight * face.identity,
+            ((face.log_scale - scale_centre) / config.scale_prior_sigma)[None],
+        ]
+    )
     # The priors on the shared unknowns are linear: their Jacobian is a diagonal.
     prior_jac_diag = jnp.concatenate(
         [
@@ -300,13 +446,39 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
             jnp.full(1, 1.0 / config.scale_prior_sigma),
         ]
     ).astype(face_flat.dtype)
-    prior_jac_diag = prior_jac_diag * face_free
-
     a = jnp.einsum("nri,nrj->nij", jac_x, jac_x)
     b = jnp.einsum("nri,nrj->nij", jac_x, jac_s)
     c = jnp.einsum("nri,nrj->ij", jac_s, jac_s) + jnp.diag(prior_jac_diag**2)
     g_x = jnp.einsum("nri,nr->ni", jac_x, residual)
     g_s = jnp.einsum("nri,nr->i", jac_s, residual) + prior_jac_diag * prior
+    cost = jnp.sum(residual**2) + jnp.sum(prior**2)
+    overflow = jnp.zeros(2, bool)
+    if masks is not None:
+        mask_cost, mask_overflow, (ma, mb, mc, mgx, mgs) = jax.lax.map(
+            lambda item: _mask_terms(
+                item[0], face_flat, item[1], item[2], item[3], masks.neighbors, model, config,
+                max_tiles, outline_budget,
+            ),
+            (frames_flat, masks.cameras, masks.target, masks.weight),
+        )  # fmt: skip
+        a, b, c = a + ma, b + mb, c + jnp.sum(mc, axis=0)
+        g_x, g_s = g_x + mgx, g_s + jnp.sum(mgs, axis=0)
+        cost = cost + jnp.sum(mask_cost)
+        overflow = jnp.any(mask_overflow, axis=0)
+    return cost, (a, b, c, g_x, g_s), overflow
+
+
+@eqx.filter_jit
+def _damped_step(frames_flat, face_flat, blocks, damping, frame_free, face_free):
+    """Return the Levenberg-Marquardt step's new ``(frames, face)``, solved exactly by Schur
+    complement: the per-frame blocks are eliminated first (vmapped Cholesky of ~58x58
+    blocks), leaving an (S x S) system in the ~80 shared unknowns."""
+    a, b, c, g_x, g_s = blocks
+    # Frozen parameters: zero rows and columns, so their step is zero.
+    a = a * frame_free[None, :, None] * frame_free[None, None, :]
+    b = b * frame_free[None, :, None] * face_free[None, None, :]
+    c = c * face_free[:, None] * face_free[None, :]
+    g_x, g_s = g_x * frame_free[None], g_s * face_free
     # Marquardt's scaling of the damping by the diagonal keeps it unit-free; the small
     # constant keeps frozen (all-zero) blocks invertible.
     eye_x = jnp.eye(a.shape[-1], dtype=a.dtype)
@@ -324,13 +496,29 @@ def _schur_step(frames_flat, face_flat, damping, frame_free, face_free, scale_ce
     rhs = g_s - jnp.einsum("npi,np->i", b, a_inv_g)
     delta_s = -jnp.linalg.solve(schur, rhs)
     delta_x = -(a_inv_g + jnp.einsum("npi,i->np", a_inv_b, delta_s))
-    new_frames = frames_flat + delta_x * frame_free[None]
-    new_face = face_flat + delta_s * face_free
-    return new_frames, new_face, cost(frames_flat, face_flat), cost(new_frames, new_face)
+    return frames_flat + delta_x * frame_free[None], face_flat + delta_s * face_free
 
 
-def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig):
-    """Return ``(params, converged, steps)`` from Schur-complement Levenberg-Marquardt."""
+def _tile_budget(model, frames_flat, face_flat, cameras: PinholeCamera) -> int:
+    """Return a rasterizer tile budget for every frame's render, with margin."""
+    return int(_max_tile_need(frames_flat, face_flat, cameras, model) * 1.5) + 256
+
+
+@eqx.filter_jit
+def _max_tile_need(frames_flat, face_flat, cameras, model):
+    def need(frame, camera):
+        pos_h, _ = camera.project(_posed_vertices(model, _unflat_face(face_flat), frame))
+        return tile_count(pos_h, model.faces, camera.resolution)
+
+    return jnp.max(jax.vmap(need)(frames_flat, cameras))
+
+
+def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
+              scale_centre, masks: MaskObservations | None = None,
+              max_steps: int | None = None):  # fmt: skip
+    """Return ``(params, converged, steps)`` from Schur-complement Levenberg-Marquardt.
+
+    ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
     frames = _flat_frames(params.frames)
     face = _flat_face(params.face)
     frame_free = _flat_frames(
@@ -339,25 +527,61 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
     face_free = _flat_face(
         jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.face, params.face)
     )
-    scale_centre = params.face.log_scale  # the inter-ocular prior's scale, from initial_params
+    max_tiles = 0 if masks is None else _tile_budget(model, frames, face, masks.cameras)
+    # Outline pixels per frame whose Jacobian is computed: the work is per budget slot, so
+    # start near a head's outline length (~4.2 pixels per pixel of width, both sides of
+    # the edge) and grow it only if a frame needs more.
+    outline_budget = 0
+    if masks is not None:
+        outline_budget = min(-(-5 * masks.cameras.width // 128) * 128, config.mask_max_pixels)
+    max_steps = config.solver.max_steps if max_steps is None else max_steps
+
+    def evaluate(frames, face):
+        """Cost and normal equations; retried with more tiles if the head outgrew them."""
+        nonlocal max_tiles, outline_budget
+        while True:
+            cost, blocks, overflow = _normal_equations(
+                frames, face, scale_centre, model, observations, masks, config, max_tiles,
+                outline_budget,
+            )  # fmt: skip
+            tiles_overflow, outline_overflow = (bool(v) for v in overflow)
+            if outline_overflow and outline_budget < config.mask_max_pixels:
+                outline_budget = min(2 * outline_budget, config.mask_max_pixels)
+                continue
+            if outline_overflow:
+                raise SunstageError(
+                    f"the head's outline is longer than coarse.mask_max_pixels = "
+                    f"{config.mask_max_pixels} pixels at mask_resolution "
+                    f"{config.mask_resolution}; raise mask_max_pixels or lower mask_resolution"
+                )
+            if not tiles_overflow:
+                return float(cost), blocks
+            max_tiles = max(_tile_budget(model, frames, face, masks.cameras), max_tiles * 2)
+
+    # Each step evaluates the normal equations at the trial point, which the next step
+    # reuses when the trial is accepted: one pass over the frames per step.
+    cost, blocks = evaluate(frames, face)
     damping = 1e-3
     converged = False
     steps = 0
-    while steps < config.solver.max_steps:
+    while steps < max_steps:
         steps += 1
-        new_frames, new_face, before, after = _schur_step(
-            frames, face, jnp.asarray(damping, frames.dtype), frame_free, face_free, scale_centre,
-            model, observations, config,
-        )  # fmt: skip
-        before, after = float(before), float(after)
-        if np.isfinite(after) and after < before:
-            improvement = (before - after) / max(before, 1e-30)
-            frames, face = new_frames, new_face
+        trial_frames, trial_face = _damped_step(
+            frames, face, blocks, jnp.asarray(damping, frames.dtype), frame_free, face_free
+        )
+        trial_cost, trial_blocks = evaluate(trial_frames, trial_face)
+        # Converged when a step changes the cost by less than rtol, accepted or not: the
+        # per-frame blocks see their neighbours' expressions fixed, so near the minimum a
+        # step can fail to descend by float32 noise (~1e-6 of the cost) forever.
+        settled = abs(trial_cost - cost) <= config.solver.rtol * max(cost, 1e-30)
+        accepted = bool(np.isfinite(trial_cost) and trial_cost < cost)
+        if accepted:
+            frames, face, cost, blocks = trial_frames, trial_face, trial_cost, trial_blocks
             damping = max(damping / 3.0, 1e-9)
-            if improvement < config.solver.rtol:
-                converged = True
-                break
-        else:
+        if settled:
+            converged = True
+            break
+        if not accepted:
             damping *= 4.0
             if damping > 1e8:
                 converged = True  # no step lowers the cost: a (local) minimum
@@ -365,8 +589,61 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
     return CoarseParams(face=_unflat_face(face), frames=_unflat_frames(frames)), converged, steps
 
 
-def coarse_fit(model, observations: LandmarkObservations, config: CoarseConfig) -> CoarseFit:
-    """Return the ``CoarseFit`` of ``model`` to landmark observations (see module docstring)."""
+def predicted_skin(
+    model, params: CoarseParams, cameras: PinholeCamera, skin_values=None
+) -> np.ndarray:
+    """Return ``(N, H, W)`` bool: the pixels where each frame's fitted head shows skin.
+
+    Skin is every triangle outside the regions a skin mask ignores
+    (:data:`sunstage.capture.MASK_IGNORED_REGIONS`), or where ``skin_values`` (``(F,)``
+    bool) says, at the cameras' own resolution.
+    """
+    if skin_values is None:
+        skin_values = triangle_mask_values(model) == MASK_SKIN
+    is_skin = jnp.asarray(skin_values)
+    frames = _flat_frames(params.frames)
+    face_flat = _flat_face(params.face)
+    budget = _tile_budget(model, frames, face_flat, cameras)
+    return np.asarray(_skin_images(frames, face_flat, cameras, is_skin, model, budget))
+
+
+@eqx.filter_jit
+def _skin_images(frames_flat, face_flat, cameras, is_skin, model, max_tiles: int):
+    def one(item):
+        frame, camera = item
+        pos_h, depth = camera.project(_posed_vertices(model, _unflat_face(face_flat), frame))
+        fragments = rasterize(
+            pos_h, depth, model.faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
+        )
+        return fragments.mask & is_skin[jnp.maximum(fragments.triangle_id, 0)]
+
+    return jax.lax.map(one, (frames_flat, cameras))
+
+
+def mask_iou(predicted: np.ndarray, masks) -> np.ndarray:
+    """Return ``(N,)`` IoU of predicted skin with each mask's skin (255), over the pixels the
+    mask does not ignore; NaN for frames without a mask."""
+    ious = np.full(len(masks), np.nan)
+    for i, mask in enumerate(masks):
+        if mask is None:
+            continue
+        known = (mask == MASK_SKIN) | (mask < MASK_IGNORE // 2)
+        truth = mask == MASK_SKIN
+        union = np.sum((predicted[i] | truth) & known)
+        ious[i] = np.sum(predicted[i] & truth & known) / max(union, 1)
+    return ious
+
+
+def coarse_fit(
+    model, observations: LandmarkObservations, config: CoarseConfig, masks=None
+) -> CoarseFit:
+    """Return the ``CoarseFit`` of ``model`` to landmarks and, if given, masks.
+
+    ``masks`` is one ``(H, W)`` uint8 capture mask (or None) per frame. The fit runs in two
+    passes: landmarks and priors alone from the PnP start, then with the silhouette term
+    added (when there are masks and ``config.mask_weight > 0``), because the silhouette's
+    gradient only sees outlines that already nearly overlap.
+    """
     if config.solver.method != "levenberg_marquardt":
         raise SunstageError(
             f"coarse.solver.method = {config.solver.method!r} is not supported by the coarse "
@@ -374,20 +651,48 @@ def coarse_fit(model, observations: LandmarkObservations, config: CoarseConfig) 
         )
     if not bool(jnp.any(observations.valid)):
         raise SunstageError("no frame has landmarks: run landmark detection or provide them")
+    if masks is not None and len(masks) != observations.valid.shape[0]:
+        raise SunstageError(f"{len(masks)} masks for {observations.valid.shape[0]} frames")
     start = time.perf_counter()
     params = initial_params(model, observations, config)
+    scale_centre = params.face.log_scale  # from the inter-ocular distance prior
     mask = free_mask(params, config.free)
-    params, converged, steps = _joint_lm(params, mask, model, observations, config)
-    result = "successful" if converged else "stopped at solver.max_steps before converging"
+    params, converged, steps = _joint_lm(params, mask, model, observations, config, scale_centre)
+    use_masks = (
+        masks is not None
+        and config.mask_weight > 0
+        and config.mask_steps > 0
+        and any(m is not None for m in masks)
+    )
+    mask_converged = True
+    if use_masks:
+        for level in reversed(range(config.mask_levels)):
+            resolution = max(16, config.mask_resolution >> level)
+            silhouettes = mask_observations(model, masks, observations.cameras, resolution)
+            params, mask_converged, more = _joint_lm(
+                params, mask, model, observations, config, scale_centre, masks=silhouettes,
+                max_steps=config.mask_steps,
+            )  # fmt: skip
+            steps += more
+    if not converged:
+        result = "the landmark pass stopped at solver.max_steps before converging"
+    elif use_masks and not mask_converged:
+        result = f"the finest silhouette pass ended at coarse.mask_steps = {config.mask_steps}"
+    else:
+        result = "successful"
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(params)):
         raise SunstageError("the coarse fit diverged (NaN parameters); check the landmarks")
     predicted = project_landmarks(model, params, observations.cameras)
     used = fitted_landmarks(config)
     squared = jnp.sum((predicted[:, used] - observations.landmarks[:, used]) ** 2, axis=-1)
     rmse = jnp.where(observations.valid, jnp.sqrt(jnp.mean(squared, axis=-1)), jnp.nan)
+    ious = np.full(observations.valid.shape[0], np.nan)
+    if masks is not None:
+        ious = mask_iou(predicted_skin(model, params, observations.cameras), masks)
     return CoarseFit(
         params=params,
         landmark_rmse_px=rmse,
+        mask_iou=jnp.asarray(ious, jnp.float32),
         valid=observations.valid,
         result=result,
         steps=int(steps),

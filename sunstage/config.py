@@ -66,11 +66,28 @@ class CoarseConfig:
     # Adult inter-ocular distances vary by about 7%: without this prior, global scale trades
     # against every frame's distance to the camera, which perspective barely pins down.
     scale_prior_sigma: float = 0.07
+    # Silhouette term: antialiased coverage of the head against the capture's masks (1 on
+    # skin, 0 on background, ignored elsewhere), rendered at mask_resolution pixels across.
+    # The weight is per pixel of that resolution, in landmark-noise units; 0 turns it off.
+    mask_weight: float = 1.0
+    mask_resolution: int = 112
+    mask_max_pixels: int = 1024  # outline pixels (and their vertices) per frame in the Jacobian
+    # The silhouette passes (after the landmark pass) run coarse to fine: mask_levels
+    # resolutions, halving from mask_resolution, mask_steps Levenberg-Marquardt steps each.
+    # An outline's gradient only reaches about a pixel, so coarse levels move it further.
+    mask_levels: int = 1
+    mask_steps: int = 8
     solver: SolverConfig = SolverConfig()
 
     def __post_init__(self):
         if self.landmark_sigma_px <= 0 or self.robust_threshold_px <= 0:
             raise ConfigError("coarse.landmark_sigma_px and robust_threshold_px must be positive")
+        if self.mask_weight < 0 or self.mask_resolution < 16 or self.mask_max_pixels < 64:
+            raise ConfigError(
+                "coarse.mask_weight must be >= 0, mask_resolution >= 16, mask_max_pixels >= 64"
+            )
+        if self.mask_steps < 0 or self.mask_levels < 1:
+            raise ConfigError("coarse.mask_steps must be >= 0 and mask_levels >= 1")
         if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0:
             raise ConfigError("coarse.inter_ocular_m and scale_prior_sigma must be positive")
 

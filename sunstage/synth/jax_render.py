@@ -28,19 +28,9 @@ from renderer.interpolate import interpolate, sample_texture
 from renderer.rasterize import rasterize, tile_count
 from renderer.shading import blinn_phong, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
+from sunstage.capture import triangle_mask_values
 
-# Regions that are not skin: the evaluation ignores them (mask value 128).
-IGNORE_REGIONS = ("eyes", "eyebrows", "scalp", "mouth_interior", "eye_sockets")
 SHADOW_RESOLUTION = 1024
-
-
-def face_mask_values(model) -> np.ndarray:
-    """Return ``(F,)`` uint8: 255 for skin triangles, 128 for the ignored regions."""
-    values = np.full(model.faces.shape[0], 255, np.uint8)
-    for name in IGNORE_REGIONS:
-        if name in model.region_names:
-            values[np.asarray(model.region(name))] = 128
-    return values
 
 
 def _ray_directions(camera) -> jnp.ndarray:
@@ -74,7 +64,7 @@ class JaxHead:
         self.uv_faces = jnp.asarray(model.uv_faces)
         self.uvs = jnp.asarray(model.uvs)
         self.neighbors = jnp.asarray(triangle_neighbors(np.asarray(model.faces)))
-        self.mask_values = jnp.asarray(face_mask_values(model).astype(np.int32))
+        self.mask_values = jnp.asarray(triangle_mask_values(model).astype(np.int32))
         self.albedo = jnp.asarray(subject.albedo)
         self.maps = jnp.asarray(np.stack([subject.specular, subject.shininess], -1))
         self.displacement_grad = displacement_gradient(jnp.asarray(subject.displacement))

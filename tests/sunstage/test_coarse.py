@@ -114,3 +114,38 @@ def test_unsupported_solver_is_a_clear_error(model):
     )
     with pytest.raises(SunstageError, match="no frame has landmarks"):
         coarse_fit(model, no_landmarks, CoarseConfig())
+
+
+def _render_masks(model, params, cameras):
+    """Capture-style masks of ``params``: 255 skin, 128 other head regions, 0 background."""
+    from sunstage.coarse import predicted_skin
+
+    skin = predicted_skin(model, params, cameras)
+    everything = predicted_skin(
+        model, params, cameras, skin_values=np.ones(model.faces.shape[0], bool)
+    )
+    return [
+        np.where(s, 255, np.where(h, 128, 0)).astype(np.uint8) for s, h in zip(skin, everything)
+    ]
+
+
+def test_silhouette_term_fixes_what_landmarks_leave_open(model):
+    """A face outside the mean shape: landmarks alone leave the outline off; with the masks
+    the fitted skin matches them (IoU) and the outline's gradient moved the shape."""
+    rng = np.random.default_rng(4)
+    truth, cameras = _rig(model, 6, rng)
+    identity = jnp.asarray(np.clip(rng.normal(0, 1.2, model.n_identity), -2.5, 2.5), jnp.float32)
+    truth = CoarseParams(FaceParams(identity, jnp.asarray(0.0)), truth.frames)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 1.0, (6, 68, 2)), jnp.float32
+    )
+    observations = LandmarkObservations(landmarks, jnp.ones(6, bool), cameras, jnp.arange(6))
+    masks = _render_masks(model, truth, cameras)
+    masks[3] = None  # a frame without a mask takes part through its landmarks only
+    without = coarse_fit(model, observations, CoarseConfig(mask_weight=0.0), masks=masks)
+    with_masks = coarse_fit(model, observations, CoarseConfig(mask_levels=3, mask_steps=6), masks=masks)
+    iou_without, iou_with = np.asarray(without.mask_iou), np.asarray(with_masks.mask_iou)
+    assert np.isnan(iou_with[3]) and np.isnan(iou_without[3])
+    assert np.nanmin(iou_with) > 0.95
+    assert np.nanmean(iou_with) > np.nanmean(iou_without) + 0.01
+    assert np.nanmax(np.asarray(with_masks.landmark_rmse_px)) < 3.0
