@@ -125,7 +125,8 @@ def _render_masks(model, params, cameras):
         model, params, cameras, skin_values=np.ones(model.faces.shape[0], bool)
     )
     return [
-        np.where(s, 255, np.where(h, 128, 0)).astype(np.uint8) for s, h in zip(skin, everything)
+        np.where(s, 255, np.where(h, 128, 0)).astype(np.uint8)
+        for s, h in zip(skin, everything, strict=True)
     ]
 
 
@@ -143,7 +144,8 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
     masks = _render_masks(model, truth, cameras)
     masks[3] = None  # a frame without a mask takes part through its landmarks only
     without = coarse_fit(model, observations, CoarseConfig(mask_weight=0.0), masks=masks)
-    with_masks = coarse_fit(model, observations, CoarseConfig(mask_levels=3, mask_steps=6), masks=masks)
+    config = CoarseConfig(mask_levels=3, mask_steps=6)
+    with_masks = coarse_fit(model, observations, config, masks=masks)
     iou_without, iou_with = np.asarray(without.mask_iou), np.asarray(with_masks.mask_iou)
     assert np.isnan(iou_with[3]) and np.isnan(iou_without[3])
     assert np.nanmin(iou_with) > 0.95
