@@ -45,6 +45,7 @@ from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
 from sunstage.errors import SunstageError
 from sunstage.params import (
+    CameraParams,
     CoarseParams,
     FaceParams,
     FrameParams,
@@ -144,6 +145,8 @@ class CoarseFit(eqx.Module):
         result: "successful" when every solve converged, else what stopped early.
         steps: Levenberg-Marquardt iterations taken.
         seconds: wall time of the solve (compilation included).
+        warnings: what the user should know: frames skipped, frames the intrinsics cannot
+            explain.
     """
 
     params: CoarseParams
@@ -153,6 +156,7 @@ class CoarseFit(eqx.Module):
     result: str = eqx.field(static=True)
     steps: int = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+    warnings: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def converged(self) -> bool:
@@ -251,6 +255,7 @@ def project_landmarks(
 ) -> Float[Array, "N 68 2"]:
     """Return each frame's landmarks projected by its camera, in pixels."""
     world = posed_landmarks(model, params)
+    cameras = with_focal(cameras, params.camera)
     return jax.vmap(lambda camera, points: camera.pixels(points))(cameras, world)
 
 
@@ -261,12 +266,15 @@ def _pseudo_huber(r, delta):
     return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + (r / delta) ** 2)))
 
 
-def _frame_residuals(frame, face, previous, following, has_previous, has_following, model,
-                     landmarks, valid, camera, config: CoarseConfig):  # fmt: skip
-    """Return one frame's residuals with the shared face and its neighbours' expressions fixed."""
+def _frame_residuals(frame, face, camera_params, previous, following, has_previous,
+                     has_following, model, landmarks, valid, camera,
+                     config: CoarseConfig):  # fmt: skip
+    """Return one frame's residuals with the shared unknowns and its neighbours'
+    expressions fixed."""
     params = CoarseParams(
         face=face,
         frames=FrameParams(frame.rotation[None], frame.translation[None], frame.expression[None]),
+        camera=camera_params,
     )
     cameras = jax.tree.map(lambda leaf: leaf[None], camera)
     used = jnp.asarray(fitted_landmarks(config))
@@ -290,12 +298,26 @@ def _unflat_frames(flat: Float[Array, "N P"]) -> FrameParams:
     return FrameParams(flat[:, :3], flat[:, 3:6], flat[:, 6:])
 
 
-def _flat_face(face: FaceParams) -> Float[Array, " S"]:
-    return jnp.concatenate([face.identity, face.log_scale[None]])
+def _flat_shared(face: FaceParams, camera: CameraParams) -> Float[Array, " S"]:
+    """Return the shared unknowns as one vector: identity, log scale, log focal."""
+    return jnp.concatenate([face.identity, face.log_scale[None], camera.log_focal[None]])
 
 
 def _unflat_face(flat: Float[Array, " S"]) -> FaceParams:
-    return FaceParams(flat[:-1], flat[-1])
+    return FaceParams(flat[:-2], flat[-2])
+
+
+def _unflat_camera(flat: Float[Array, " S"]) -> CameraParams:
+    return CameraParams(flat[-1])
+
+
+def with_focal(cameras: PinholeCamera, camera_params: CameraParams) -> PinholeCamera:
+    """Return ``cameras`` (one or stacked) with fx and fy scaled by ``exp(log_focal)``."""
+    factor = jnp.exp(camera_params.log_focal)
+    return PinholeCamera(
+        cameras.fx * factor, cameras.fy * factor, cameras.cx, cameras.cy,
+        cameras.world_to_camera, cameras.width, cameras.height,
+    )  # fmt: skip
 
 
 def _neighbours(expression, order):
@@ -341,7 +363,7 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model,
     """
     faces = jnp.asarray(model.faces, jnp.int32)
     verts = _posed_vertices(model, _unflat_face(face_flat), frame_flat)
-    pos_h, depth = camera.project(verts)
+    pos_h, depth = with_focal(camera, _unflat_camera(face_flat)).project(verts)
     fragments = rasterize(
         pos_h, depth, faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
     )
@@ -385,7 +407,8 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model,
             + jnp.tensordot(x[6:], model.expression_basis[:, safe_ids], axes=1)
         )
         posed = jnp.exp(face.log_scale) * rest @ rotation_matrix(x[:3]).T + x[3:6][None]
-        pos_h_outline = fixed_pos_h.at[scatter_ids].set(camera.project(posed)[0], mode="drop")
+        rows_h, _ = with_focal(camera, _unflat_camera(shared)).project(posed)
+        pos_h_outline = fixed_pos_h.at[scatter_ids].set(rows_h, mode="drop")
         values = antialias_pixels(hard, fragments, pos_h_outline, faces, neighbors,
                                   pixels)[:, 0]  # fmt: skip
         return outline_scale * (values - outline_target)
@@ -418,8 +441,8 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
 
     def frame_residual(x, shared, prev, foll, has_p, has_f, landmarks, valid, camera):
         parts = _frame_residuals(
-            FrameParams(x[:3], x[3:6], x[6:]), _unflat_face(shared), prev, foll, has_p, has_f,
-            model, landmarks, valid, camera, config,
+            FrameParams(x[:3], x[3:6], x[6:]), _unflat_face(shared), _unflat_camera(shared),
+            prev, foll, has_p, has_f, model, landmarks, valid, camera, config,
         )  # fmt: skip
         return jnp.concatenate([jnp.ravel(v) for v in parts.values()])
 
@@ -433,17 +456,20 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
         frames_flat, face_flat, *args
     )
     face = _unflat_face(face_flat)
+    log_focal = _unflat_camera(face_flat).log_focal
     prior = jnp.concatenate(
         [
             identity_weight * face.identity,
             ((face.log_scale - scale_centre) / config.scale_prior_sigma)[None],
+            (log_focal / config.focal_prior_sigma)[None],
         ]
     )
     # The priors on the shared unknowns are linear: their Jacobian is a diagonal.
     prior_jac_diag = jnp.concatenate(
         [
-            jnp.full(face_flat.shape[0] - 1, identity_weight),
+            jnp.full(face_flat.shape[0] - 2, identity_weight),
             jnp.full(1, 1.0 / config.scale_prior_sigma),
+            jnp.full(1, 1.0 / config.focal_prior_sigma),
         ]
     ).astype(face_flat.dtype)
     a = jnp.einsum("nri,nrj->nij", jac_x, jac_x)
@@ -507,6 +533,7 @@ def _tile_budget(model, frames_flat, face_flat, cameras: PinholeCamera) -> int:
 @eqx.filter_jit
 def _max_tile_need(frames_flat, face_flat, cameras, model):
     def need(frame, camera):
+        camera = with_focal(camera, _unflat_camera(face_flat))
         pos_h, _ = camera.project(_posed_vertices(model, _unflat_face(face_flat), frame))
         return tile_count(pos_h, model.faces, camera.resolution)
 
@@ -520,13 +547,15 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
 
     ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
     frames = _flat_frames(params.frames)
-    face = _flat_face(params.face)
+    face = _flat_shared(params.face, params.camera)
     frame_free = _flat_frames(
         jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.frames, params.frames)
     )[0]
-    face_free = _flat_face(
-        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.face, params.face)
-    )
+    shared_free = jax.tree.map(
+        lambda m, x: jnp.full_like(x, float(m)), (mask.face, mask.camera),
+        (params.face, params.camera),
+    )  # fmt: skip
+    face_free = _flat_shared(*shared_free)
     max_tiles = 0 if masks is None else _tile_budget(model, frames, face, masks.cameras)
     # Outline pixels per frame whose Jacobian is computed: the work is per budget slot, so
     # start near a head's outline length (~4.2 pixels per pixel of width, both sides of
@@ -586,7 +615,10 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
             if damping > 1e8:
                 converged = True  # no step lowers the cost: a (local) minimum
                 break
-    return CoarseParams(face=_unflat_face(face), frames=_unflat_frames(frames)), converged, steps
+    fitted = CoarseParams(
+        face=_unflat_face(face), frames=_unflat_frames(frames), camera=_unflat_camera(face)
+    )
+    return fitted, converged, steps
 
 
 def predicted_skin(
@@ -602,7 +634,7 @@ def predicted_skin(
         skin_values = triangle_mask_values(model) == MASK_SKIN
     is_skin = jnp.asarray(skin_values)
     frames = _flat_frames(params.frames)
-    face_flat = _flat_face(params.face)
+    face_flat = _flat_shared(params.face, params.camera)
     budget = _tile_budget(model, frames, face_flat, cameras)
     return np.asarray(_skin_images(frames, face_flat, cameras, is_skin, model, budget))
 
@@ -611,6 +643,7 @@ def predicted_skin(
 def _skin_images(frames_flat, face_flat, cameras, is_skin, model, max_tiles: int):
     def one(item):
         frame, camera = item
+        camera = with_focal(camera, _unflat_camera(face_flat))
         pos_h, depth = camera.project(_posed_vertices(model, _unflat_face(face_flat), frame))
         fragments = rasterize(
             pos_h, depth, model.faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
@@ -697,4 +730,37 @@ def coarse_fit(
         result=result,
         steps=int(steps),
         seconds=time.perf_counter() - start,
+        warnings=_warnings(np.asarray(rmse), np.asarray(observations.valid), masks, config),
     )
+
+
+def _frame_list(indices) -> str:
+    shown = ", ".join(str(int(i)) for i in indices[:12])
+    return shown + (f" and {len(indices) - 12} more" if len(indices) > 12 else "")
+
+
+def _warnings(rmse, valid, masks, config: CoarseConfig) -> tuple[str, ...]:
+    """Return the fit's warnings: skipped frames, and frames whose landmarks stay far off."""
+    found = []
+    skipped = np.flatnonzero(~valid)
+    if skipped.size:
+        how = "its mask and its neighbours" if masks is not None else "its neighbours only"
+        found.append(
+            f"frames {_frame_list(skipped)} have no landmarks: skipped by the landmark term "
+            f"(posed from {how})"
+        )
+    # Per-frame pose, expression and the shared shape absorb much of a wrong camera (an 80%
+    # error in one frame's fy left 4 px where the others had 0.5), so a frame is flagged
+    # against the others: over 3x the median frame's error, and over 2 sigma of noise.
+    typical = float(np.nanmedian(rmse[valid])) if valid.any() else 0.0
+    limit = max(3.0 * typical, 2.0 * config.landmark_sigma_px)
+    bad = np.flatnonzero(valid & (np.nan_to_num(rmse) > limit))
+    if bad.size:
+        worst = ", ".join(f"{rmse[i]:.1f}" for i in bad[:12])
+        found.append(
+            f"frames {_frame_list(bad)}: landmark RMSE {worst} px after the coarse fit (over "
+            f"{limit:.1f} px): the intrinsics cannot explain these frames' landmarks. Check "
+            "fl_x, fl_y, cx, cy and distortion in transforms.json (or these frames' "
+            'landmarks), or free "camera.log_focal" in coarse.free'
+        )
+    return tuple(found)

@@ -66,6 +66,9 @@ class CoarseConfig:
     # Adult inter-ocular distances vary by about 7%: without this prior, global scale trades
     # against every frame's distance to the camera, which perspective barely pins down.
     scale_prior_sigma: float = 0.07
+    # Focal-length refinement (free "camera.log_focal"): a prior on the log of the factor
+    # applied to the capture's fx and fy. Phone metadata is usually within 10%.
+    focal_prior_sigma: float = 0.1
     # Silhouette term: antialiased coverage of the head against the capture's masks (1 on
     # skin, 0 on background, ignored elsewhere), rendered at mask_resolution pixels across.
     # The weight is per pixel of that resolution, in landmark-noise units; 0 turns it off.
@@ -88,8 +91,10 @@ class CoarseConfig:
             )
         if self.mask_steps < 0 or self.mask_levels < 1:
             raise ConfigError("coarse.mask_steps must be >= 0 and mask_levels >= 1")
-        if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0:
-            raise ConfigError("coarse.inter_ocular_m and scale_prior_sigma must be positive")
+        if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0 or self.focal_prior_sigma <= 0:
+            raise ConfigError(
+                "coarse.inter_ocular_m, scale_prior_sigma and focal_prior_sigma must be positive"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,11 +34,23 @@ class FrameParams(eqx.Module):
     expression: Float[Array, "N E"]
 
 
+class CameraParams(eqx.Module):
+    """Shared camera refinement: ``log_focal`` scales every frame's fx and fy by its exp
+    (the capture's intrinsics are the prior; 0 keeps them)."""
+
+    log_focal: Float[Array, ""]
+
+
+def _no_focal_change() -> CameraParams:
+    return CameraParams(jnp.zeros((), jnp.float32))
+
+
 class CoarseParams(eqx.Module):
     """The coarse stage's unknowns."""
 
     face: FaceParams
     frames: FrameParams
+    camera: CameraParams = eqx.field(default_factory=_no_focal_change)
 
 
 def leaf_names(tree) -> list[str]:

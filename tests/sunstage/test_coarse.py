@@ -5,16 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from renderer.camera import look_at_gl, pinhole_from_c2w_gl
+from renderer.camera import PinholeCamera, look_at_gl, pinhole_from_c2w_gl
 from sunstage.coarse import (
     LandmarkObservations,
     _pseudo_huber,
     coarse_fit,
     project_landmarks,
     stack_cameras,
+    with_focal,
 )
 from sunstage.config import CoarseConfig, SolverConfig
-from sunstage.params import CoarseParams, FaceParams, FrameParams, rotation_matrix
+from sunstage.params import CameraParams, CoarseParams, FaceParams, FrameParams, rotation_matrix
 
 
 @pytest.fixture(scope="module")
@@ -151,3 +152,38 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
     assert np.nanmin(iou_with) > 0.95
     assert np.nanmean(iou_with) > np.nanmean(iou_without) + 0.01
     assert np.nanmax(np.asarray(with_masks.landmark_rmse_px)) < 3.0
+
+
+def test_intrinsics_that_cannot_explain_a_frame_are_named(model):
+    rng = np.random.default_rng(6)
+    truth, cameras = _rig(model, 6, rng)
+    landmarks = project_landmarks(model, truth, cameras)
+    # Frame 4's landmarks were seen with a 80% taller pixel aspect than its intrinsics say.
+    wrong = PinholeCamera(
+        cameras.fx, cameras.fy.at[4].multiply(1.8), cameras.cx, cameras.cy,
+        cameras.world_to_camera, cameras.width, cameras.height,
+    )  # fmt: skip
+    valid = jnp.array([True, True, False, True, True, True])
+    observations = LandmarkObservations(landmarks, valid, wrong, jnp.arange(6))
+    fit = coarse_fit(model, observations, CoarseConfig(solver=SolverConfig(max_steps=20)))
+    assert len(fit.warnings) == 2
+    assert "frames 2 have no landmarks" in fit.warnings[0]
+    assert fit.warnings[1].startswith("frames 4:") and "intrinsics" in fit.warnings[1]
+
+
+def test_focal_refinement_moves_toward_the_true_focal(model):
+    """Landmarks at selfie distance constrain the focal length only weakly (the head's
+    distance trades against it), so the check is direction and rough size, not precision."""
+    rng = np.random.default_rng(5)
+    truth, cameras = _rig(model, 12, rng)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 1.0, (12, 68, 2)), jnp.float32
+    )
+    wrong = with_focal(cameras, CameraParams(jnp.log(jnp.asarray(1.3, jnp.float32))))
+    observations = LandmarkObservations(landmarks, jnp.ones(12, bool), wrong, jnp.arange(12))
+    config = CoarseConfig(free=CoarseConfig().free + ("camera.log_focal",), focal_prior_sigma=0.3)
+    fit = coarse_fit(model, observations, config)
+    factor = float(jnp.exp(fit.params.camera.log_focal))
+    assert 0.7 < factor < 0.85  # the truth is 1 / 1.3 = 0.77
+    frozen = coarse_fit(model, observations, CoarseConfig())
+    assert float(frozen.params.camera.log_focal) == 0.0

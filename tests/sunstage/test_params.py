@@ -31,9 +31,10 @@ def test_leaf_names_and_free_masks():
         "frames.rotation",
         "frames.translation",
         "frames.expression",
+        "camera.log_focal",
     ]
     mask = free_mask(params, ["frames", "face.identity"])
-    assert jax.tree.leaves(mask) == [True, False, True, True, True]
+    assert jax.tree.leaves(mask) == [True, False, True, True, True, False]
     with pytest.raises(SunstageError, match=r"unknown parameter name 'frames\.rot'"):
         free_mask(params, ["frames.rot"])
 
