@@ -27,8 +27,10 @@ phone's tracking.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
+from pathlib import Path
 
 import cv2
 import equinox as eqx
@@ -44,12 +46,14 @@ from renderer.rasterize import rasterize, tile_count
 from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
 from sunstage.errors import SunstageError
+from sunstage.io import write_npz
 from sunstage.params import (
     CameraParams,
     CoarseParams,
     FaceParams,
     FrameParams,
     free_mask,
+    leaf_names,
     rotation_matrix,
 )
 
@@ -542,7 +546,7 @@ def _max_tile_need(frames_flat, face_flat, cameras, model):
 
 def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
               scale_centre, masks: MaskObservations | None = None,
-              max_steps: int | None = None):  # fmt: skip
+              max_steps: int | None = None, on_step=None):  # fmt: skip
     """Return ``(params, converged, steps)`` from Schur-complement Levenberg-Marquardt.
 
     ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
@@ -607,6 +611,8 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
         if accepted:
             frames, face, cost, blocks = trial_frames, trial_face, trial_cost, trial_blocks
             damping = max(damping / 3.0, 1e-9)
+            if on_step is not None:
+                on_step(steps, cost, _unflat_params(frames, face))
         if settled:
             converged = True
             break
@@ -615,10 +621,15 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
             if damping > 1e8:
                 converged = True  # no step lowers the cost: a (local) minimum
                 break
-    fitted = CoarseParams(
-        face=_unflat_face(face), frames=_unflat_frames(frames), camera=_unflat_camera(face)
+    return _unflat_params(frames, face), converged, steps
+
+
+def _unflat_params(frames_flat, shared_flat) -> CoarseParams:
+    return CoarseParams(
+        face=_unflat_face(shared_flat),
+        frames=_unflat_frames(frames_flat),
+        camera=_unflat_camera(shared_flat),
     )
-    return fitted, converged, steps
 
 
 def predicted_skin(
@@ -668,14 +679,19 @@ def mask_iou(predicted: np.ndarray, masks) -> np.ndarray:
 
 
 def coarse_fit(
-    model, observations: LandmarkObservations, config: CoarseConfig, masks=None
-) -> CoarseFit:
+    model, observations: LandmarkObservations, config: CoarseConfig, masks=None, *,
+    checkpoint: Path | None = None, progress=None,
+) -> CoarseFit:  # fmt: skip
     """Return the ``CoarseFit`` of ``model`` to landmarks and, if given, masks.
 
-    ``masks`` is one ``(H, W)`` uint8 capture mask (or None) per frame. The fit runs in two
+    ``masks`` is one ``(H, W)`` uint8 capture mask (or None) per frame. The fit runs in
     passes: landmarks and priors alone from the PnP start, then with the silhouette term
     added (when there are masks and ``config.mask_weight > 0``), because the silhouette's
     gradient only sees outlines that already nearly overlap.
+
+    With ``checkpoint`` (an ``.npz`` path), every accepted step is saved there, and a fit
+    of the same observations and config started again resumes from it. ``progress(name,
+    step, cost)`` is called after every accepted step.
     """
     if config.solver.method != "levenberg_marquardt":
         raise SunstageError(
@@ -690,23 +706,53 @@ def coarse_fit(
     params = initial_params(model, observations, config)
     scale_centre = params.face.log_scale  # from the inter-ocular distance prior
     mask = free_mask(params, config.free)
-    params, converged, steps = _joint_lm(params, mask, model, observations, config, scale_centre)
     use_masks = (
         masks is not None
         and config.mask_weight > 0
         and config.mask_steps > 0
         and any(m is not None for m in masks)
     )
-    mask_converged = True
+    # The passes: landmarks alone, then the silhouette coarse to fine.
+    passes = [None]
     if use_masks:
-        for level in reversed(range(config.mask_levels)):
-            resolution = max(16, config.mask_resolution >> level)
+        passes += [
+            max(16, config.mask_resolution >> level)
+            for level in reversed(range(config.mask_levels))
+        ]
+    first_pass = 0
+    saved = None
+    if checkpoint is not None:
+        saved = _Checkpoint(checkpoint, _fingerprint(observations, masks, config))
+        resumed = saved.load(params)
+        if resumed is not None:
+            first_pass, params = resumed
+            if progress is not None:
+                progress(f"resuming from {checkpoint} (pass {first_pass + 1})", None, None)
+    converged = mask_converged = True
+    steps = 0
+    for index in range(first_pass, len(passes)):
+        resolution = passes[index]
+        silhouettes = None
+        name = "landmarks"
+        if resolution is not None:
             silhouettes = mask_observations(model, masks, observations.cameras, resolution)
-            params, mask_converged, more = _joint_lm(
-                params, mask, model, observations, config, scale_centre, masks=silhouettes,
-                max_steps=config.mask_steps,
-            )  # fmt: skip
-            steps += more
+            name = f"silhouette at {resolution} px"
+
+        def on_step(step, cost, fitted, index=index, name=name):
+            if saved is not None:
+                saved.save(index, fitted)
+            if progress is not None:
+                progress(name, step, cost)
+
+        params, done, more = _joint_lm(
+            params, mask, model, observations, config, scale_centre, masks=silhouettes,
+            max_steps=None if resolution is None else config.mask_steps, on_step=on_step,
+        )  # fmt: skip
+        steps += more
+        if resolution is None:
+            converged = done
+        else:
+            mask_converged = done
     if not converged:
         result = "the landmark pass stopped at solver.max_steps before converging"
     elif use_masks and not mask_converged:
@@ -764,3 +810,164 @@ def _warnings(rmse, valid, masks, config: CoarseConfig) -> tuple[str, ...]:
             'landmarks), or free "camera.log_focal" in coarse.free'
         )
     return tuple(found)
+
+
+def _fingerprint(observations: LandmarkObservations, masks, config: CoarseConfig) -> str:
+    """Return a digest of what a fit depends on: a checkpoint of other inputs is not resumed."""
+    from sunstage.config import to_toml
+
+    digest = hashlib.sha256(to_toml(config).encode())
+    for array in (observations.landmarks, observations.valid, observations.cameras.fx,
+                  observations.cameras.world_to_camera):  # fmt: skip
+        digest.update(np.ascontiguousarray(np.asarray(array)).tobytes())
+    for mask in masks or ():
+        digest.update(b"-" if mask is None else np.ascontiguousarray(mask).tobytes())
+    return digest.hexdigest()
+
+
+class _Checkpoint:
+    """The last accepted parameters of a coarse fit, and which pass they belong to."""
+
+    def __init__(self, path: Path, fingerprint: str):
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+
+    def save(self, pass_index: int, params: CoarseParams) -> None:
+        arrays = {name: np.asarray(leaf) for name, leaf in
+                  zip(leaf_names(params), jax.tree.leaves(params), strict=True)}  # fmt: skip
+        arrays["pass_index"] = np.asarray(pass_index)
+        arrays["fingerprint"] = np.asarray(self.fingerprint)
+        write_npz(self.path, arrays)
+
+    def load(self, like: CoarseParams) -> tuple[int, CoarseParams] | None:
+        """Return ``(pass_index, params)`` if the file holds a checkpoint of this fit."""
+        if not self.path.is_file():
+            return None
+        try:
+            with np.load(self.path) as data:
+                if str(data["fingerprint"]) != self.fingerprint:
+                    return None
+                leaves = [jnp.asarray(data[name]) for name in leaf_names(like)]
+                pass_index = int(data["pass_index"])
+        except (OSError, KeyError, ValueError):
+            return None  # unreadable or from another version: start over
+        structure = jax.tree_util.tree_structure(like)
+        return pass_index, jax.tree_util.tree_unflatten(structure, leaves)
+
+
+def save_coarse_fit(fit: CoarseFit, directory: Path, frame_indices=None) -> None:
+    """Write ``params.npz`` (arrays by dotted name) and ``metrics.json`` into ``directory``.
+
+    ``frame_indices`` are the capture frame indices the fit's rows belong to (default
+    0..N-1); they are stored so a later stage can match rows to frames.
+    """
+    from sunstage.io import write_json
+
+    directory = Path(directory)
+    params = fit.params
+    count = int(fit.valid.shape[0])
+    indices = np.arange(count) if frame_indices is None else np.asarray(frame_indices)
+    arrays = {name: np.asarray(leaf) for name, leaf in
+              zip(leaf_names(params), jax.tree.leaves(params), strict=True)}  # fmt: skip
+    arrays.update(
+        frame_index=indices.astype(np.int32),
+        landmark_rmse_px=np.asarray(fit.landmark_rmse_px),
+        mask_iou=np.asarray(fit.mask_iou),
+        valid=np.asarray(fit.valid),
+    )
+    write_npz(directory / "params.npz", arrays)
+
+    def summary(values):
+        values = np.asarray(values, np.float64)
+        if not np.isfinite(values).any():
+            return None
+        return {
+            "median": round(float(np.nanmedian(values)), 4),
+            "mean": round(float(np.nanmean(values)), 4),
+            "min": round(float(np.nanmin(values)), 4),
+            "max": round(float(np.nanmax(values)), 4),
+        }
+
+    write_json(
+        directory / "metrics.json",
+        {
+            "result": fit.result,
+            "converged": fit.converged,
+            "steps": fit.steps,
+            "seconds": round(fit.seconds, 2),
+            "frames": count,
+            "frames_used": int(np.sum(np.asarray(fit.valid))),
+            "landmark_rmse_px": summary(fit.landmark_rmse_px),
+            "mask_iou": summary(fit.mask_iou),
+            "scale": round(float(jnp.exp(params.face.log_scale)), 5),
+            "focal_factor": round(float(jnp.exp(params.camera.log_focal)), 5),
+            "warnings": list(fit.warnings),
+            "per_frame": [
+                {
+                    "frame": int(indices[i]),
+                    "landmark_rmse_px": _finite_or_none(fit.landmark_rmse_px[i]),
+                    "mask_iou": _finite_or_none(fit.mask_iou[i]),
+                }
+                for i in range(count)
+            ],
+        },
+    )
+
+
+def _finite_or_none(value):
+    value = float(value)
+    return round(value, 4) if math.isfinite(value) else None
+
+
+def load_coarse_params(path: Path) -> tuple[CoarseParams, np.ndarray]:
+    """Return ``(params, frame_index)`` from a ``params.npz`` written by :func:`save_coarse_fit`."""
+    try:
+        with np.load(path) as data:
+            arrays = {name: jnp.asarray(data[name]) for name in data.files}
+    except (OSError, ValueError) as error:
+        raise SunstageError(f"{path}: not a readable coarse fit ({error})") from None
+    try:
+        params = CoarseParams(
+            face=FaceParams(arrays["face.identity"], arrays["face.log_scale"]),
+            frames=FrameParams(
+                arrays["frames.rotation"],
+                arrays["frames.translation"],
+                arrays["frames.expression"],
+            ),
+            camera=CameraParams(arrays["camera.log_focal"]),
+        )
+    except KeyError as error:
+        raise SunstageError(f"{path}: a coarse fit lacks {error}; re-run the fit") from None
+    return params, np.asarray(arrays["frame_index"])
+
+
+def observations_from_capture(capture, sections=("rotation", "arc")):
+    """Return ``(observations, masks, frames)`` for the capture's frames in ``sections``.
+
+    ``frames`` are the :class:`sunstage.capture.Frame` records in fit order (the rows of
+    the fit); frames without landmarks are kept but marked invalid; ``masks`` holds each
+    frame's mask or None.
+    """
+    frames = [frame for frame in capture.frames if frame.section in sections]
+    if not frames:
+        raise SunstageError(
+            f"the capture has no frames in the sections {', '.join(sections)}; "
+            "check the 'section' fields in transforms.json"
+        )
+    landmarks = np.zeros((len(frames), 68, 2), np.float32)
+    valid = np.zeros(len(frames), bool)
+    for i, frame in enumerate(frames):
+        if frame.landmarks is not None:
+            landmarks[i] = frame.landmarks
+            valid[i] = np.isfinite(frame.landmarks).all()
+    landmarks = np.nan_to_num(landmarks)
+    # Smoothness follows capture time where it is known, else the frames' order.
+    times = [frame.time_s if frame.time_s is not None else float(i) for i, frame in
+             enumerate(frames)]  # fmt: skip
+    observations = LandmarkObservations(
+        landmarks=jnp.asarray(landmarks),
+        valid=jnp.asarray(valid),
+        cameras=stack_cameras([frame.camera() for frame in frames]),
+        order=jnp.asarray(np.argsort(times, kind="stable"), jnp.int32),
+    )
+    return observations, [frame.mask() for frame in frames], frames

@@ -34,6 +34,15 @@ def write_json(path: Path, data: object) -> None:
     write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write named arrays as an uncompressed ``.npz`` file, atomically."""
+    import io
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _atomic_write_bytes(path, buffer.getvalue())
+
+
 def write_png(path: Path, srgb: np.ndarray) -> None:
     """Write an ``(H, W, 3)`` sRGB image with values in ``[0, 1]`` as an 8-bit PNG, atomically."""
     image = np.clip(np.asarray(srgb, np.float64) * 255.0 + 0.5, 0, 255).astype(np.uint8)
