@@ -37,6 +37,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from jaxtyping import Array, Bool, Float
 
 from renderer.antialias import antialias, antialias_pixels
@@ -149,6 +150,8 @@ class CoarseFit(eqx.Module):
         result: "successful" when every solve converged, else what stopped early.
         steps: Levenberg-Marquardt iterations taken.
         seconds: wall time of the solve (compilation included).
+        cost: the final cost (landmarks, priors and, if used, the silhouette at the finest
+            resolution): comparable between solvers on the same inputs and config.
         warnings: what the user should know: frames skipped, frames the intrinsics cannot
             explain.
     """
@@ -160,6 +163,7 @@ class CoarseFit(eqx.Module):
     result: str = eqx.field(static=True)
     steps: int = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+    cost: float = eqx.field(static=True, default=math.nan)
     warnings: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
@@ -355,6 +359,20 @@ def _outline_pixels(covered, count: int):
     return pixels, jnp.arange(count) < total, total > count
 
 
+def _coverage(frame_flat, face_flat, camera, neighbors, model, max_tiles: int):
+    """Return ``(pos_h, fragments, hard, coverage)``: one frame's head rendered as hard and
+    antialiased coverage (differentiable in the parameters through the outline)."""
+    faces = jnp.asarray(model.faces, jnp.int32)
+    verts = _posed_vertices(model, _unflat_face(face_flat), frame_flat)
+    pos_h, depth = with_focal(camera, _unflat_camera(face_flat)).project(verts)
+    fragments = rasterize(
+        jax.lax.stop_gradient(pos_h), jax.lax.stop_gradient(depth), faces, camera.resolution,
+        max_tiles=max_tiles, cull_backfaces=True,
+    )  # fmt: skip
+    hard = fragments.mask[..., None].astype(pos_h.dtype)
+    return pos_h, fragments, hard, antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
+
+
 def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model, config,
                 max_tiles: int, outline_budget: int):  # fmt: skip
     """Return one frame's silhouette cost and its normal-equation blocks.
@@ -366,13 +384,9 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model,
     ``overflow`` is ``[tile budget exceeded, outline (or its vertices) over outline_budget]``.
     """
     faces = jnp.asarray(model.faces, jnp.int32)
-    verts = _posed_vertices(model, _unflat_face(face_flat), frame_flat)
-    pos_h, depth = with_focal(camera, _unflat_camera(face_flat)).project(verts)
-    fragments = rasterize(
-        pos_h, depth, faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
+    pos_h, fragments, hard, coverage = _coverage(
+        frame_flat, face_flat, camera, neighbors, model, max_tiles
     )
-    hard = fragments.mask[..., None].astype(pos_h.dtype)
-    coverage = antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
     scale = jnp.sqrt(config.mask_weight * weight)
     residual = scale * (coverage - target)
     cost = jnp.sum(residual**2)
@@ -423,25 +437,13 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model,
     return cost, overflow, blocks
 
 
-@eqx.filter_jit
-def _normal_equations(frames_flat, face_flat, scale_centre, model, observations, masks,
-                      config: CoarseConfig, max_tiles: int, outline_budget: int):  # fmt: skip
-    """Return ``(cost, blocks, overflow)``: the cost and Gauss-Newton normal equations at
-    the given parameters, in per-frame blocks.
-
-    ``blocks = (A (N, P, P), B (N, P, S), C (S, S), g_x (N, P), g_s (S,))`` for the ``P``
-    per-frame and ``S`` shared unknowns. Expression smoothness couples neighbouring frames;
-    each frame's block sees its neighbours at their current values. The silhouette term
-    (``masks`` not None) adds its blocks frame by frame (``lax.map``: rasterizing all frames
-    at once would hold every frame's buffers). ``overflow`` as in :func:`_mask_terms`.
-    """
+def _frame_residual_fn(frames_flat, model, observations, config: CoarseConfig):
+    """Return ``(frame_residual, args)``: ``frame_residual(x, shared, *args_i)`` gives one
+    frame's landmark, expression-prior and smoothness residuals, with its neighbours'
+    expressions (in ``args``) taken from ``frames_flat``; ``args`` are stacked per frame."""
     previous, following, has_previous, has_following = _neighbours(
         _unflat_frames(frames_flat).expression, observations.order
     )
-    # The identity prior is per frame: the landmark evidence on the shared face grows with
-    # the number of frames, and so must the prior, or more frames mean less regularisation.
-    frame_count = jnp.sum(observations.valid).astype(face_flat.dtype)
-    identity_weight = jnp.sqrt(config.identity_prior_weight * frame_count)
 
     def frame_residual(x, shared, prev, foll, has_p, has_f, landmarks, valid, camera):
         parts = _frame_residuals(
@@ -454,11 +456,15 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
         previous, following, has_previous, has_following,
         observations.landmarks, observations.valid, observations.cameras,
     )  # fmt: skip
-    in_axes = (0, None, 0, 0, 0, 0, 0, 0, 0)
-    residual = jax.vmap(frame_residual, in_axes=in_axes)(frames_flat, face_flat, *args)
-    jac_x, jac_s = jax.vmap(jax.jacfwd(frame_residual, argnums=(0, 1)), in_axes=in_axes)(
-        frames_flat, face_flat, *args
-    )
+    return frame_residual, args
+
+
+def _shared_prior(face_flat, scale_centre, observations, config: CoarseConfig):
+    """Return ``(residuals, jacobian_diagonal)`` of the priors on the shared unknowns."""
+    # The identity prior is per frame: the landmark evidence on the shared face grows with
+    # the number of frames, and so must the prior, or more frames mean less regularisation.
+    frame_count = jnp.sum(observations.valid).astype(face_flat.dtype)
+    identity_weight = jnp.sqrt(config.identity_prior_weight * frame_count)
     face = _unflat_face(face_flat)
     log_focal = _unflat_camera(face_flat).log_focal
     prior = jnp.concatenate(
@@ -468,14 +474,129 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
             (log_focal / config.focal_prior_sigma)[None],
         ]
     )
-    # The priors on the shared unknowns are linear: their Jacobian is a diagonal.
-    prior_jac_diag = jnp.concatenate(
+    # The priors are linear: their Jacobian is a diagonal.
+    diagonal = jnp.concatenate(
         [
             jnp.full(face_flat.shape[0] - 2, identity_weight),
             jnp.full(1, 1.0 / config.scale_prior_sigma),
             jnp.full(1, 1.0 / config.focal_prior_sigma),
         ]
     ).astype(face_flat.dtype)
+    return prior, diagonal
+
+
+@eqx.filter_jit
+def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks,
+                config: CoarseConfig, max_tiles: int):  # fmt: skip
+    """Return the same cost Levenberg-Marquardt minimises, as one differentiable function
+    of all parameters (neighbour coupling included): what the Adam path descends."""
+    frame_residual, args = _frame_residual_fn(frames_flat, model, observations, config)
+    in_axes = (0, None) + (0,) * len(args)
+    residual = jax.vmap(frame_residual, in_axes=in_axes)(frames_flat, face_flat, *args)
+    prior, _ = _shared_prior(face_flat, scale_centre, observations, config)
+    cost = jnp.sum(residual**2) + jnp.sum(prior**2)
+    if masks is None:
+        return cost
+
+    def frame_mask_cost(item):
+        frame, camera, target, weight = item
+        _, _, _, coverage = _coverage(frame, face_flat, camera, masks.neighbors, model, max_tiles)
+        return jnp.sum(config.mask_weight * weight * (coverage - target) ** 2)
+
+    return cost + jnp.sum(
+        jax.lax.map(frame_mask_cost, (frames_flat, masks.cameras, masks.target, masks.weight))
+    )
+
+
+_adam_value_and_grad = eqx.filter_jit(
+    eqx.filter_value_and_grad(
+        lambda flat, scale_centre, model, observations, masks, config, max_tiles: _total_cost(
+            flat[0], flat[1], scale_centre, model, observations, masks, config, max_tiles
+        )
+    )
+)
+
+
+@jax.jit
+def _adam_update(flat, state, grad, lr):
+    """Return Adam's new ``(params, state)``: optax's Adam moments (Kingma and Ba's
+    defaults, which the paper used) scaled by a learning rate per parameter."""
+    direction, state = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8).update(grad, state)
+    return jax.tree.map(lambda x, d, rate: x - rate * d, flat, direction, lr), state
+
+
+class StopFit(Exception):
+    """Raised by a ``progress`` callback to end a fit early with its current parameters."""
+
+
+def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig, scale_centre,
+          masks, progress=None):  # fmt: skip
+    """Return ``(params, steps, cost)`` after ``solver.max_steps`` full-batch Adam steps
+    with per-parameter learning rates (``config.adam``), on the cost of
+    :func:`_total_cost`."""
+    rates = config.adam
+    frame_rates = _flat_frames(
+        FrameParams(
+            jnp.full_like(params.frames.rotation, rates.rotation),
+            jnp.full_like(params.frames.translation, rates.translation),
+            jnp.full_like(params.frames.expression, rates.expression),
+        )
+    )
+    shared_rates = _flat_shared(
+        FaceParams(jnp.full_like(params.face.identity, rates.identity),
+                   jnp.asarray(rates.log_scale, jnp.float32)),
+        CameraParams(jnp.asarray(rates.log_focal, jnp.float32)),
+    )  # fmt: skip
+    frame_free = _flat_frames(
+        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.frames, params.frames)
+    )
+    shared_free = _flat_shared(
+        *jax.tree.map(
+            lambda m, x: jnp.full_like(x, float(m)), (mask.face, mask.camera),
+            (params.face, params.camera),
+        )
+    )  # fmt: skip
+    flat = (_flat_frames(params.frames), _flat_shared(params.face, params.camera))
+    lr = (frame_rates * frame_free, shared_rates * shared_free)
+    max_tiles = 0 if masks is None else _tile_budget(model, flat[0], flat[1], masks.cameras)
+    state = optax.scale_by_adam().init(flat)
+    cost = math.inf
+    step = 0
+    try:
+        for step in range(1, config.solver.max_steps + 1):
+            value, grad = _adam_value_and_grad(
+                flat, scale_centre, model, observations, masks, config, max_tiles
+            )
+            cost = float(value)
+            if not math.isfinite(cost):
+                raise SunstageError("the Adam coarse fit diverged (non-finite cost)")
+            flat, state = _adam_update(flat, state, grad, lr)
+            if progress is not None:
+                progress("adam", step, cost)
+    except StopFit:
+        pass
+    return _unflat_params(*flat), step, cost
+
+
+@eqx.filter_jit
+def _normal_equations(frames_flat, face_flat, scale_centre, model, observations, masks,
+                      config: CoarseConfig, max_tiles: int, outline_budget: int):  # fmt: skip
+    """Return ``(cost, blocks, overflow)``: the cost and Gauss-Newton normal equations at
+    the given parameters, in per-frame blocks.
+
+    ``blocks = (A (N, P, P), B (N, P, S), C (S, S), g_x (N, P), g_s (S,))`` for the ``P``
+    per-frame and ``S`` shared unknowns. Expression smoothness couples neighbouring frames;
+    each frame's block sees its neighbours at their current values. The silhouette term
+    (``masks`` not None) adds its blocks frame by frame (``lax.map``: rasterizing all frames
+    at once would hold every frame's buffers). ``overflow`` as in :func:`_mask_terms`.
+    """
+    frame_residual, args = _frame_residual_fn(frames_flat, model, observations, config)
+    in_axes = (0, None) + (0,) * len(args)
+    residual = jax.vmap(frame_residual, in_axes=in_axes)(frames_flat, face_flat, *args)
+    jac_x, jac_s = jax.vmap(jax.jacfwd(frame_residual, argnums=(0, 1)), in_axes=in_axes)(
+        frames_flat, face_flat, *args
+    )
+    prior, prior_jac_diag = _shared_prior(face_flat, scale_centre, observations, config)
     a = jnp.einsum("nri,nrj->nij", jac_x, jac_x)
     b = jnp.einsum("nri,nrj->nij", jac_x, jac_s)
     c = jnp.einsum("nri,nrj->ij", jac_s, jac_s) + jnp.diag(prior_jac_diag**2)
@@ -547,7 +668,7 @@ def _max_tile_need(frames_flat, face_flat, cameras, model):
 def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
               scale_centre, masks: MaskObservations | None = None,
               max_steps: int | None = None, on_step=None):  # fmt: skip
-    """Return ``(params, converged, steps)`` from Schur-complement Levenberg-Marquardt.
+    """Return ``(params, converged, steps, cost)`` from Schur-complement Levenberg-Marquardt.
 
     ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
     frames = _flat_frames(params.frames)
@@ -621,7 +742,7 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
             if damping > 1e8:
                 converged = True  # no step lowers the cost: a (local) minimum
                 break
-    return _unflat_params(frames, face), converged, steps
+    return _unflat_params(frames, face), converged, steps, cost
 
 
 def _unflat_params(frames_flat, shared_flat) -> CoarseParams:
@@ -693,11 +814,6 @@ def coarse_fit(
     of the same observations and config started again resumes from it. ``progress(name,
     step, cost)`` is called after every accepted step.
     """
-    if config.solver.method != "levenberg_marquardt":
-        raise SunstageError(
-            f"coarse.solver.method = {config.solver.method!r} is not supported by the coarse "
-            "stage (its structured solver is Levenberg-Marquardt); use levenberg_marquardt"
-        )
     if not bool(jnp.any(observations.valid)):
         raise SunstageError("no frame has landmarks: run landmark detection or provide them")
     if masks is not None and len(masks) != observations.valid.shape[0]:
@@ -712,6 +828,19 @@ def coarse_fit(
         and config.mask_steps > 0
         and any(m is not None for m in masks)
     )
+    if config.solver.method == "adam":
+        # The paper's schedule: every term from the start, one step per epoch over all
+        # frames, at the finest mask resolution.
+        silhouettes = None
+        if use_masks:
+            silhouettes = mask_observations(
+                model, masks, observations.cameras, config.mask_resolution
+            )
+        params, steps, cost = _adam(
+            params, mask, model, observations, config, scale_centre, silhouettes, progress
+        )
+        return _finish(model, params, observations, masks, config, start, steps, cost,
+                       f"adam: {steps} epochs")  # fmt: skip
     # The passes: landmarks alone, then the silhouette coarse to fine.
     passes = [None]
     if use_masks:
@@ -729,7 +858,7 @@ def coarse_fit(
             if progress is not None:
                 progress(f"resuming from {checkpoint} (pass {first_pass + 1})", None, None)
     converged = mask_converged = True
-    steps = 0
+    steps, cost = 0, math.nan
     for index in range(first_pass, len(passes)):
         resolution = passes[index]
         silhouettes = None
@@ -744,7 +873,7 @@ def coarse_fit(
             if progress is not None:
                 progress(name, step, cost)
 
-        params, done, more = _joint_lm(
+        params, done, more, cost = _joint_lm(
             params, mask, model, observations, config, scale_centre, masks=silhouettes,
             max_steps=None if resolution is None else config.mask_steps, on_step=on_step,
         )  # fmt: skip
@@ -759,6 +888,11 @@ def coarse_fit(
         result = f"the finest silhouette pass ended at coarse.mask_steps = {config.mask_steps}"
     else:
         result = "successful"
+    return _finish(model, params, observations, masks, config, start, steps, cost, result)
+
+
+def _finish(model, params, observations, masks, config, start, steps, cost, result):
+    """Return the ``CoarseFit`` record: per-frame landmark RMSE and mask IoU, warnings."""
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(params)):
         raise SunstageError("the coarse fit diverged (NaN parameters); check the landmarks")
     predicted = project_landmarks(model, params, observations.cameras)
@@ -776,6 +910,7 @@ def coarse_fit(
         result=result,
         steps=int(steps),
         seconds=time.perf_counter() - start,
+        cost=float(cost),
         warnings=_warnings(np.asarray(rmse), np.asarray(observations.valid), masks, config),
     )
 

@@ -27,19 +27,39 @@ class ConfigError(SunstageError):
 
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
-    """Which optimiser runs a stage, and when it stops."""
+    """Which optimiser runs a stage, and when it stops.
 
-    method: Literal["levenberg_marquardt", "gauss_newton", "bfgs", "adam"] = "levenberg_marquardt"
+    ``levenberg_marquardt`` is the structured solver; ``adam`` runs plain Adam on the same
+    losses (``max_steps`` epochs of one step over every frame), for comparison with the
+    paper's schedule.
+    """
+
+    method: Literal["levenberg_marquardt", "adam"] = "levenberg_marquardt"
     max_steps: int = 100
     rtol: float = 1e-6
-    atol: float = 1e-8
-    learning_rate: float = 1e-2  # Adam only
 
     def __post_init__(self):
         if self.max_steps < 1:
             raise ConfigError(f"solver.max_steps must be at least 1, got {self.max_steps}")
-        if self.rtol <= 0 or self.atol <= 0 or self.learning_rate <= 0:
-            raise ConfigError("solver.rtol, solver.atol and solver.learning_rate must be positive")
+        if self.rtol <= 0:
+            raise ConfigError("solver.rtol must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class AdamRates:
+    """Adam step sizes per parameter. Defaults: the SunStage supplementary's table B.1
+    (identity, pose and expression 1e-4; scale and translation 1e-2)."""
+
+    identity: float = 1e-4
+    log_scale: float = 1e-2
+    rotation: float = 1e-4
+    translation: float = 1e-2
+    expression: float = 1e-4
+    log_focal: float = 1e-4
+
+    def __post_init__(self):
+        if min(dataclasses.astuple(self)) <= 0:
+            raise ConfigError("coarse.adam learning rates must be positive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +101,7 @@ class CoarseConfig:
     mask_levels: int = 1
     mask_steps: int = 8
     solver: SolverConfig = SolverConfig()
+    adam: AdamRates = AdamRates()  # used when solver.method = "adam"
 
     def __post_init__(self):
         if self.landmark_sigma_px <= 0 or self.robust_threshold_px <= 0:

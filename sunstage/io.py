@@ -50,3 +50,12 @@ def write_png(path: Path, srgb: np.ndarray) -> None:
     if not ok:
         raise OSError(f"could not encode {path} as PNG")
     _atomic_write_bytes(path, encoded.tobytes())
+
+
+def write_bytes_from_figure(path: Path, figure) -> None:
+    """Write a matplotlib ``figure`` as a PNG, atomically."""
+    import io
+
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    _atomic_write_bytes(path, buffer.getvalue())

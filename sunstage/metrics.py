@@ -415,3 +415,37 @@ def skin_iou_many(predicted_skin: Sequence[np.ndarray], masks: Sequence[np.ndarr
     return np.array(
         [skin_iou(p, m) for p, m in zip(predicted_skin, masks, strict=True)], np.float64
     )
+
+
+def coarse_errors(model, params, frame_index, truth: Truth) -> dict:
+    """Return a coarse fit's errors against a synthetic capture's ground truth.
+
+    ``params`` is a :class:`sunstage.params.CoarseParams` whose rows are the capture frames
+    ``frame_index``. Reports the head-rotation error per frame (median, max, degrees), the
+    mean distance from the fitted neutral face surface to the true one after a similarity
+    alignment (face region, millimetres), and the relative error of the global scale.
+    """
+    from sunstage.params import rotation_matrix
+
+    rows = {int(f): k for k, f in enumerate(truth.frame_index)}
+    missing = [int(f) for f in frame_index if int(f) not in rows]
+    if missing:
+        raise SunstageError(f"frames {missing[:8]} have no ground truth")
+    order = np.array([rows[int(f)] for f in frame_index])
+    fitted = np.asarray(rotation_matrix(params.frames.rotation), np.float64)
+    errors = rotation_error_deg(fitted, truth.head_rotation[order])
+    faces = np.asarray(model.faces)
+    region = np.unique(faces[np.asarray(model.region("face"))])
+    neutral = np.asarray(
+        model.vertices(params.face.identity, np.zeros(model.n_expression, np.float32)), np.float64
+    )
+    surface = surface_distance_m(neutral, truth.neutral_vertices(model), faces, region)
+    scale = float(np.exp(float(params.face.log_scale)))
+    true_scale = float(np.median(truth.head_scale[order]))
+    return {
+        "rotation_error_deg_median": round(float(np.median(errors)), 3),
+        "rotation_error_deg_max": round(float(np.max(errors)), 3),
+        "surface_distance_mm_mean": round(1000 * surface["mean_m"], 3),
+        "surface_distance_mm_p95": round(1000 * surface["p95_m"], 3),
+        "scale_error": round(scale / true_scale - 1.0, 4),
+    }

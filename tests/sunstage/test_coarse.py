@@ -101,15 +101,13 @@ def test_robust_residual_is_smooth_at_zero():
     assert float(values[3]) < 50.0 / 2  # outliers grow like sqrt(|r|), not |r|
 
 
-def test_unsupported_solver_is_a_clear_error(model):
+def test_frames_without_any_landmarks_are_a_clear_error(model):
     from sunstage.errors import SunstageError
 
     truth, cameras = _rig(model, 2, np.random.default_rng(2))
     observations = LandmarkObservations(
         project_landmarks(model, truth, cameras), jnp.ones(2, bool), cameras, jnp.arange(2)
     )
-    with pytest.raises(SunstageError, match="use levenberg_marquardt"):
-        coarse_fit(model, observations, CoarseConfig(solver=SolverConfig(method="adam")))
     no_landmarks = LandmarkObservations(
         observations.landmarks, jnp.zeros(2, bool), cameras, jnp.arange(2)
     )
@@ -187,3 +185,34 @@ def test_focal_refinement_moves_toward_the_true_focal(model):
     assert 0.7 < factor < 0.85  # the truth is 1 / 1.3 = 0.77
     frozen = coarse_fit(model, observations, CoarseConfig())
     assert float(frozen.params.camera.log_focal) == 0.0
+
+
+def test_adam_path_descends_the_same_cost_and_stops_on_request(model):
+    from sunstage.coarse import StopFit
+    from sunstage.config import AdamRates, load_config
+
+    paper = load_config("paper").coarse
+    assert paper.solver.method == "adam" and paper.solver.max_steps == 2000
+    assert paper.adam.rotation == 1e-4 and paper.adam.translation == 1e-2
+    rng = np.random.default_rng(7)
+    truth, cameras = _rig(model, 4, rng)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 1.0, (4, 68, 2)), jnp.float32
+    )
+    observations = LandmarkObservations(landmarks, jnp.ones(4, bool), cameras, jnp.arange(4))
+    costs = []
+
+    def progress(name, step, cost):
+        costs.append(cost)
+        if step == 40:
+            raise StopFit
+
+    config = CoarseConfig(
+        solver=SolverConfig(method="adam", max_steps=500),
+        adam=AdamRates(identity=1e-2, rotation=1e-3, expression=1e-3, translation=1e-3),
+    )
+    fit = coarse_fit(model, observations, config, progress=progress)
+    assert fit.steps == 40 and len(costs) == 40
+    assert costs[-1] < 0.9 * costs[0] and costs[-1] < min(costs[:10])
+    lm = coarse_fit(model, observations, CoarseConfig())
+    assert lm.cost < costs[-1]  # the structured solver reaches a lower cost
