@@ -155,10 +155,12 @@ def run(args: argparse.Namespace) -> int:
             [
                 f"Coarse fit on a {coarse['frames']}-frame synthetic capture "
                 f"(`capture/`, {coarse['synth_s']} s to render): landmark RMSE "
-                f"{coarse['landmark_rmse_px_median']} px median, head-rotation error "
+                f"{coarse['landmark_rmse_px_median']} px median, skin IoU "
+                f"{coarse['mask_iou_median']} median, head-rotation error "
                 f"{coarse['rotation_error_deg_median']} deg median "
-                f"(max {coarse['rotation_error_deg_max']}), {coarse['fit_s']} s, "
-                f"{coarse['result']}.",
+                f"(max {coarse['rotation_error_deg_max']}), face surface "
+                f"{coarse['surface_distance_mm_mean']} mm from the truth; "
+                f"{coarse['fit_s']} s, {coarse['result']}.",
                 "",
             ]
             if coarse
@@ -175,12 +177,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dict:
     """Render a small synthetic capture, fit the coarse stage to it, score it on the truth."""
-    import json
-
     from sunstage.capture import load_capture
-    from sunstage.coarse import LandmarkObservations, coarse_fit, stack_cameras
+    from sunstage.coarse import coarse_fit, observations_from_capture, save_coarse_fit
     from sunstage.config import load_config, save_config
-    from sunstage.params import rotation_matrix
+    from sunstage.metrics import coarse_errors, load_truth
     from sunstage.synth.generate import config_for, synthesize
 
     capture_dir = out / "capture"
@@ -188,30 +188,21 @@ def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dic
     with console.status(f"rendering a {frames}-frame synthetic capture (Mitsuba 3)"):
         synthesize(config_for("tiny", frames=frames, size=128), capture_dir, model=model)
     synth_s = time.perf_counter() - tick
-    capture = load_capture(capture_dir)
-    shots = [frame for frame in capture.frames if frame.section == "rotation"]
-    observations = LandmarkObservations(
-        landmarks=jnp.asarray(np.stack([frame.landmarks for frame in shots]), jnp.float32),
-        valid=jnp.ones(len(shots), bool),
-        cameras=stack_cameras([frame.camera() for frame in shots]),
-        order=jnp.arange(len(shots), dtype=jnp.int32),
-    )
+    observations, masks, shots = observations_from_capture(load_capture(capture_dir))
     config = load_config("default")
     save_config(config, out / "fit_config.toml")
-    with console.status("coarse fit (landmarks)"):
-        fit = coarse_fit(model, observations, config.coarse)
-    truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
-    head = np.array([shot["head_to_world"] for shot in truth["frames"]])[: len(shots), :3, :3]
-    head = head / np.linalg.norm(head[:, :, 0], axis=1)[:, None, None]
-    fitted = np.asarray(rotation_matrix(fit.params.frames.rotation))
-    cosine = (np.trace(np.swapaxes(fitted, 1, 2) @ head, axis1=1, axis2=2) - 1.0) / 2.0
-    errors = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    with console.status("coarse fit (landmarks, then silhouettes)"):
+        fit = coarse_fit(model, observations, config.coarse, masks)
+    save_coarse_fit(fit, out / "coarse", frame_indices=[shot.index for shot in shots])
+    errors = coarse_errors(
+        model, fit.params, [shot.index for shot in shots], load_truth(capture_dir)
+    )
     return {
         "frames": len(shots),
         "synth_s": round(synth_s, 1),
         "fit_s": round(fit.seconds, 1),
         "result": fit.result,
         "landmark_rmse_px_median": round(float(np.nanmedian(np.asarray(fit.landmark_rmse_px))), 2),
-        "rotation_error_deg_median": round(float(np.median(errors)), 2),
-        "rotation_error_deg_max": round(float(np.max(errors)), 2),
+        "mask_iou_median": round(float(np.nanmedian(np.asarray(fit.mask_iou))), 3),
+        **errors,
     }

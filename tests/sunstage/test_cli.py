@@ -29,6 +29,8 @@ def test_demo_writes_renders_a_report_and_says_there_is_no_fit(tmp_path, capsys)
     assert status["fit"] is None and "no fit yet" in status["fit_status"]
     coarse = status["coarse_fit"]
     assert coarse["frames"] == 6 and coarse["landmark_rmse_px_median"] < 3.0
+    assert coarse["mask_iou_median"] > 0.9 and coarse["surface_distance_mm_mean"] < 5.0
+    assert (tmp_path / "coarse" / "metrics.json").is_file()
     assert (tmp_path / "capture" / "transforms.json").is_file()
     assert (tmp_path / "fit_config.toml").is_file()
     assert status["triangles"] > 8000
