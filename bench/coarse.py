@@ -6,8 +6,9 @@ the default config's wall time, landmark RMSE (against the noisy and the noisele
 landmarks), skin-mask IoU, median head-rotation error, surface distance and scale error
 against the ground truth; then the ``paper`` config (Adam, the supplementary's learning
 rates) on the same inputs, until it reaches the default's final cost or runs out of time
-(60x the default's time; quick: 20x), reported as a time ratio (a lower bound when the
-cost is not reached). Writes ``coarse.json`` and the cost-vs-time chart ``coarse.png``.
+(50.5x the default's time, just past the goal of 50x; quick: 20x), reported as a time
+ratio (a lower bound when the cost is not reached). Writes ``coarse.json`` and the
+cost-vs-time chart ``coarse.png``.
 The capture is generated once into ``out_dir/captures/`` and reused.
 """
 
@@ -104,14 +105,14 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
 
     lm_fit, lm_trace = traced("default")
     lm = summary(lm_fit)
-    cap_s = (20 if quick else 60) * lm_fit.seconds
+    # Just past the goal: stopping there shows the ratio is at least 50 without an hour more.
+    cap_s = (20.0 if quick else 50.5) * lm_fit.seconds
     adam_fit, adam_trace = traced(
         "paper", stop=lambda seconds, cost: cost <= lm_fit.cost or seconds > cap_s
     )
     reached = bool(adam_trace) and adam_trace[-1][1] <= lm_fit.cost
     adam = summary(adam_fit)
     adam_seconds = adam_trace[-1][0] if adam_trace else adam_fit.seconds
-    scale_to_200 = 200 / len(frames)
     result = {
         "quick": quick,
         "capture": folder.name,
@@ -135,8 +136,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             <= TARGETS["rotation_error_deg_median"],
             "surface_distance_mm_mean": lm["surface_distance_mm_mean"]
             <= TARGETS["surface_distance_mm_mean"],
-            # Time grows about linearly with frames; quick runs scale their 24 frames up.
-            "seconds_200_frames": lm_fit.seconds * scale_to_200 <= TARGETS["seconds_200_frames"],
+            # Only a 200-frame run measures it (a small run's time is mostly compilation).
+            "seconds_200_frames": None
+            if len(frames) != 200
+            else lm_fit.seconds <= TARGETS["seconds_200_frames"],
             "adam_ratio": adam_seconds / lm_fit.seconds >= TARGETS["adam_ratio"],
         },
         "traces": {"levenberg_marquardt": lm_trace, "paper_adam": adam_trace[::10]},

@@ -10,9 +10,10 @@ on an antialiased coverage image moves the outline.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from renderer.geometry import dot
 from renderer.rasterize import Fragments
@@ -56,6 +57,117 @@ def antialias(
     return out
 
 
+class PixelEdges(eqx.Module):
+    """The blends :func:`antialias` applies to M listed pixels, with every discrete choice
+    made: for each pixel, four pairs (with its successor down the column and along the row,
+    then with its predecessor), each blended across one edge of the occluding triangle.
+
+    Attributes:
+        pixels: ``(M,)`` flat pixel indices (``row * W + col``).
+        others: ``(M, 4)`` flat index of each pair's other pixel.
+        first, second: ``(M, 4)`` vertex ids of the chosen edge's endpoints, in the order
+            whose cross product (times ``sign``) is the edge function, positive inside.
+        sign: ``(M, 4)`` the occluder's on-screen orientation.
+        active: ``(M, 4)`` whether the pair blends at all.
+        a_occludes: ``(M, 4)`` whether the pair's first member is the occluder's pixel.
+        centres: ``(2, M, 4, 2)`` pixel centres of the pair's first and second member.
+    """
+
+    pixels: Int[Array, " M"]
+    others: Int[Array, "M 4"]
+    first: Int[Array, "M 4"]
+    second: Int[Array, "M 4"]
+    sign: Float[Array, "M 4"]
+    active: Bool[Array, "M 4"]
+    a_occludes: Bool[Array, "M 4"]
+    centres: Float[Array, "2 M 4 2"]
+
+
+def pixel_edges(
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    neighbors: Int[Array, "F 3"],
+    pixels: Int[Array, " M"],
+) -> PixelEdges:
+    """Return the :class:`PixelEdges` of the listed pixels (no gradients flow through it)."""
+    faces = jnp.asarray(faces, jnp.int32)
+    neighbors = jnp.asarray(neighbors, jnp.int32)
+    fixed = jax.lax.stop_gradient(pos_h)
+    facing = _facing(fixed, faces)
+    height, width = fragments.triangle_id.shape
+    flat_ids = fragments.triangle_id.reshape(-1)
+    flat_depth = jax.lax.stop_gradient(fragments.depth).reshape(-1)
+    rows, cols = pixels // width, pixels % width
+    slots = {name: [] for name in ("others", "first", "second", "sign", "active", "occludes")}
+    centres_a, centres_b = [], []
+    for a, b in ((1, 2), (0, 1)):  # the pairs (pixel, successor), then (predecessor, pixel)
+        for axis, (coordinate, size) in enumerate(((rows, height), (cols, width))):
+            # Each pixel with its predecessor and successor along the axis, stacked as
+            # (3, M). Outside the image the pixel itself is used: a pair of equal triangle
+            # ids never blends, so the missing neighbour adds nothing.
+            offsets = jnp.array([-1, 0, 1], pixels.dtype)[:, None]
+            along = jnp.clip(coordinate[None] + offsets, 0, size - 1)
+            at = along * width + cols[None] if axis == 0 else rows[None] * width + along
+            tri_id = flat_ids[at]
+            corners = fixed[faces[jnp.maximum(tri_id, 0)]]
+            edge_fns, silhouettes = _pixel_geometry(tri_id, corners, facing, neighbors)
+            x = (along if axis == 1 else cols[None]).astype(pos_h.dtype) + 0.5
+            y = (along if axis == 0 else rows[None]).astype(pos_h.dtype) + 0.5
+            centres = (x, y, jnp.ones_like(x))
+            active, a_occludes, which = _pair_choice(
+                tri_id, flat_depth[at], centres, edge_fns, silhouettes, a, b, axis
+            )
+            occluder = jnp.maximum(jnp.where(a_occludes, tri_id[a], tri_id[b]), 0)
+            # Edge function k vanishes on the edge through vertices k + 1 and k + 2.
+            slots["first"].append(faces[occluder, (which + 1) % 3])
+            slots["second"].append(faces[occluder, (which + 2) % 3])
+            slots["sign"].append(facing[occluder])
+            slots["active"].append(active)
+            slots["occludes"].append(a_occludes)
+            slots["others"].append(at[b] if a == 1 else at[a])
+            centres_a.append(jnp.stack([x[a], y[a]], -1))
+            centres_b.append(jnp.stack([x[b], y[b]], -1))
+    stacked = {name: jnp.stack(values, axis=1) for name, values in slots.items()}
+    return PixelEdges(
+        pixels=pixels,
+        others=stacked["others"],
+        first=stacked["first"],
+        second=stacked["second"],
+        sign=stacked["sign"],
+        active=stacked["active"],
+        a_occludes=stacked["occludes"],
+        centres=jnp.stack([jnp.stack(centres_a, 1), jnp.stack(centres_b, 1)]),
+    )
+
+
+def blend_pixel_edges(
+    edges: PixelEdges,
+    color: Float[Array, "H W C"],
+    first_pos_h: Float[Array, "M 4 3"],
+    second_pos_h: Float[Array, "M 4 3"],
+) -> Float[Array, "M C"]:
+    """Return the antialiased colour of the listed pixels, differentiable in the positions
+    of the chosen edges' endpoints (``pos_h[edges.first]``, ``pos_h[edges.second]``).
+
+    Taking the endpoints as arguments lets a caller supply them with its own (cheaper)
+    derivatives, e.g. a Gauss-Newton Jacobian through a few hundred outline vertices.
+    """
+    flat_color = color.reshape(-1, color.shape[-1])
+    coefficients = edges.sign[..., None] * jnp.cross(first_pos_h, second_pos_h)
+    edge = [coefficients[..., k] for k in range(3)]
+    x, y = edges.centres[..., 0], edges.centres[..., 1]
+    centres = (x, y, jnp.ones_like(x))
+    weight_a, weight_b = _pair_blend(edge, centres, edges.active, edges.a_occludes, 0, 1)
+    own = flat_color[edges.pixels]  # (M, C)
+    other = flat_color[edges.others]  # (M, 4, C)
+    # Slots 0-1: the pixel is the pair's first member (difference other - own);
+    # slots 2-3: its second (the pair's difference is own - other).
+    forward = jnp.sum(weight_a[:, :2, None] * (other[:, :2] - own[:, None]), axis=1)
+    backward = jnp.sum(weight_b[:, 2:, None] * (own[:, None] - other[:, 2:]), axis=1)
+    return own + forward - backward
+
+
 def antialias_pixels(
     color: Float[Array, "H W C"],
     fragments: Fragments,
@@ -69,53 +181,11 @@ def antialias_pixels(
     ``pixels`` index the row-major flattened image (``row * W + col``). The values equal
     ``antialias(...).reshape(-1, C)[pixels]``, but the work, and the work of a Jacobian
     through it, scales with ``M`` rather than the image: only the listed pixels and their
-    four neighbours are looked at. Use it where a Jacobian of a silhouette term is needed
-    (Gauss-Newton), with ``pixels`` the few hundred pixels next to the outline; elsewhere
-    :func:`antialias` leaves ``color`` unchanged anyway.
+    four neighbours are looked at, and only the chosen edges' endpoints carry derivatives.
+    (:func:`pixel_edges` and :func:`blend_pixel_edges` are its two halves.)
     """
-    faces = jnp.asarray(faces, jnp.int32)
-    neighbors = jnp.asarray(neighbors, jnp.int32)
-    facing = _facing(pos_h, faces)
-    height, width = fragments.triangle_id.shape
-    flat_ids = fragments.triangle_id.reshape(-1)
-    flat_depth = jax.lax.stop_gradient(fragments.depth).reshape(-1)
-    flat_color = color.reshape(height * width, -1)
-    rows, cols = pixels // width, pixels % width
-    out = flat_color[pixels]
-    for axis, (coordinate, size) in enumerate(((rows, height), (cols, width))):
-        # Each pixel with its predecessor and successor along the axis, stacked as (3, M).
-        # Outside the image the pixel itself is used: a pair of equal triangle ids never
-        # blends, so the missing neighbour adds nothing.
-        offsets = jnp.array([-1, 0, 1], pixels.dtype)[:, None]
-        along = jnp.clip(coordinate[None] + offsets, 0, size - 1)
-        at = along * width + cols[None] if axis == 0 else rows[None] * width + along
-        tri_id = flat_ids[at]
-        # Every discrete choice from positions without gradients; then only the chosen
-        # edge's two vertices are differentiated (in forward mode the work of a Jacobian
-        # scales with what carries tangents).
-        corners = jax.lax.stop_gradient(pos_h)[faces[jnp.maximum(tri_id, 0)]]
-        edge_fns, silhouettes = _pixel_geometry(tri_id, corners, facing, neighbors)
-        x = (along if axis == 1 else cols[None]).astype(pos_h.dtype) + 0.5
-        y = (along if axis == 0 else rows[None]).astype(pos_h.dtype) + 0.5
-        centres = (x, y, jnp.ones_like(x))
-        depth = flat_depth[at]
-        own, previous, following = flat_color[at[1]], flat_color[at[0]], flat_color[at[2]]
-        for a, b in ((1, 2), (0, 1)):  # the pairs (pixel, successor), (predecessor, pixel)
-            active, a_occludes, which = _pair_choice(
-                tri_id, depth, centres, edge_fns, silhouettes, a, b, axis
-            )
-            occluder = jnp.maximum(jnp.where(a_occludes, tri_id[a], tri_id[b]), 0)
-            # Edge function k vanishes on the edge through vertices k + 1 and k + 2.
-            first = pos_h[faces[occluder, (which + 1) % 3]]
-            second = pos_h[faces[occluder, (which + 2) % 3]]
-            coefficients = facing[occluder][:, None] * jnp.cross(first, second)
-            edge = [coefficients[:, k] for k in range(3)]
-            weight_a, weight_b = _pair_blend(edge, centres, active, a_occludes, a, b)
-            if a == 1:
-                out = out + weight_a[:, None] * (following - own)
-            else:
-                out = out - weight_b[:, None] * (own - previous)
-    return out
+    edges = pixel_edges(fragments, pos_h, faces, neighbors, pixels)
+    return blend_pixel_edges(edges, color, pos_h[edges.first], pos_h[edges.second])
 
 
 def _facing(pos_h, faces):

@@ -40,7 +40,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float
 
-from renderer.antialias import antialias, antialias_pixels
+from renderer.antialias import antialias, blend_pixel_edges, pixel_edges
 from renderer.camera import PinholeCamera, rigid_inverse
 from renderer.geometry import triangle_neighbors
 from renderer.rasterize import rasterize, tile_count
@@ -90,12 +90,15 @@ class MaskObservations(eqx.Module):
             without a mask).
         cameras: the frames' cameras with intrinsics scaled to ``(w, h)``, stacked.
         neighbors: ``(F, 3)`` the head mesh's triangle adjacency (for antialiasing).
+        bases: ``(V, 3, E + K)`` the model's expression then identity bases, vertex-major,
+            so the outline Jacobian gathers contiguous rows.
     """
 
     target: Float[Array, "N h w"]
     weight: Float[Array, "N h w"]
     cameras: PinholeCamera
     neighbors: Array
+    bases: Float[Array, "V 3 B"]
 
 
 def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> MaskObservations:
@@ -134,6 +137,15 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
         weight=jnp.asarray(np.stack(weights), jnp.float32),
         cameras=scaled,
         neighbors=jnp.asarray(triangle_neighbors(np.asarray(model.faces))),
+        bases=jnp.asarray(
+            np.concatenate(
+                [
+                    np.transpose(np.asarray(model.expression_basis), (1, 2, 0)),
+                    np.transpose(np.asarray(model.identity_basis), (1, 2, 0)),
+                ],
+                axis=-1,
+            )
+        ),
     )
 
 
@@ -373,15 +385,62 @@ def _coverage(frame_flat, face_flat, camera, neighbors, model, max_tiles: int):
     return pos_h, fragments, hard, antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
 
 
-def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model, config,
-                max_tiles: int, outline_budget: int):  # fmt: skip
+def _vertex_jacobian(model, bases, ids, frame_flat, face_flat, camera):
+    """Return ``(E, 3, P + S)``: the derivative of the projected positions ``pos_h`` of the
+    model vertices ``ids`` with respect to one frame's flat parameters ``[rotation,
+    translation, expression]`` and then the shared ``[identity, log_scale, log_focal]``.
+
+    ``bases`` is :attr:`MaskObservations.bases` (expression then identity, vertex-major)."""
+    face = _unflat_face(face_flat)
+    log_focal = _unflat_camera(face_flat).log_focal
+    scale = jnp.exp(face.log_scale)
+    rotation_vector, expression = frame_flat[:3], frame_flat[6:]
+    rows = bases[ids]  # (E, 3, X + K)
+    coefficients = jnp.concatenate([expression, face.identity])
+    rest = model.template[ids] + jnp.einsum("ebn,n->eb", rows, coefficients)
+    rotation = rotation_matrix(rotation_vector)
+    rotation_derivative = jax.jacfwd(rotation_matrix)(rotation_vector)  # (3, 3, 3)
+    scaled = scale * rest
+    posed = scaled @ rotation.T + frame_flat[3:6][None]
+    d_posed = jnp.concatenate(
+        [
+            jnp.einsum("abi,eb->eai", rotation_derivative, scaled),
+            jnp.broadcast_to(jnp.eye(3, dtype=posed.dtype), (ids.shape[0], 3, 3)),
+            scale * jnp.einsum("ab,ebn->ean", rotation, rows),  # expression, then identity
+            (scaled @ rotation.T)[..., None],  # d / d log_scale
+        ],
+        axis=-1,
+    )
+    focal = with_focal(camera, CameraParams(log_focal))
+    zero = jnp.zeros((), posed.dtype)
+    intrinsics = jnp.stack(
+        [
+            jnp.stack([focal.fx, zero, focal.cx]),
+            jnp.stack([zero, focal.fy, focal.cy]),
+            jnp.array([0.0, 0.0, 1.0], posed.dtype),
+        ]
+    )
+    to_pixels = intrinsics @ focal.world_to_camera[:3, :3]
+    d_pos_h = jnp.einsum("ab,ebn->ean", to_pixels, d_posed)
+    in_camera = focal.to_camera(posed)
+    d_focal = jnp.stack(
+        [focal.fx * in_camera[:, 0], focal.fy * in_camera[:, 1], jnp.zeros_like(in_camera[:, 0])],
+        axis=-1,
+    )
+    return jnp.concatenate([d_pos_h, d_focal[..., None]], axis=-1)
+
+
+def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases, model,
+                config, max_tiles: int, outline_budget: int):  # fmt: skip
     """Return one frame's silhouette cost and its normal-equation blocks.
 
     The residual is ``sqrt(mask_weight * weight) * (coverage - target)`` per pixel, with the
     antialiased coverage of the head. Only outline pixels have a derivative: their Jacobian
-    comes from :func:`antialias_pixels`, so its cost scales with the outline, not the image.
+    comes from :func:`renderer.antialias.blend_pixel_edges`, so its cost scales with the
+    outline, not the image or the mesh.
     Returns ``(cost, overflow, (A, B, C, g_x, g_s))``, where
-    ``overflow`` is ``[tile budget exceeded, outline (or its vertices) over outline_budget]``.
+    ``overflow`` is ``[tile budget exceeded, outline (or its edges' distinct endpoints)
+    over outline_budget]``.
     """
     faces = jnp.asarray(model.faces, jnp.int32)
     pos_h, fragments, hard, coverage = _coverage(
@@ -392,46 +451,34 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, model,
     cost = jnp.sum(residual**2)
     pixels, valid, too_many = _outline_pixels(fragments.mask, outline_budget)
     overflow = jnp.stack([fragments.overflow, too_many])
-    # The outline pixels' values depend only on the vertices of the triangles they and their
-    # four neighbours see. Giving tangents to just those vertices (the rest of the mesh is
-    # held fixed) makes the Jacobian's cost scale with the outline, not the mesh.
-    height, width = fragments.triangle_id.shape
-    rows, cols = pixels // width, pixels % width
-    around = jnp.stack(
-        [
-            jnp.clip(rows + dr, 0, height - 1) * width + jnp.clip(cols + dc, 0, width - 1)
-            for dr, dc in ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))
-        ]
-    )
-    seen = fragments.triangle_id.reshape(-1)[around]
-    vertex_ids = jnp.where(seen[..., None] >= 0, faces[jnp.maximum(seen, 0)], -1).reshape(-1)
-    budget = outline_budget
-    # Sorted distinct ids, -1 (background) first when present, padded with -1.
-    vertex_ids = jnp.unique(vertex_ids, size=budget + 1, fill_value=-1)
-    overflow = overflow.at[1].set(too_many | (vertex_ids[-1] >= 0))
-    vertex_ids = vertex_ids[:budget]
     outline_scale = jnp.where(valid, scale.reshape(-1)[pixels], 0.0)
-    outline_target = target.reshape(-1)[pixels]
+    # The outline pixels' values depend only on the endpoints of the edges they blend
+    # across: their positions' derivatives are written out (the model is linear in
+    # identity and expression), and pushed through the blend one parameter at a time.
+    # Forward mode through the vertices would multiply the bases by one-hot tangents.
+    edges = pixel_edges(fragments, pos_h, faces, neighbors, pixels)
+    # Most pair slots do not blend; their endpoints (any vertex: their weight is constant)
+    # are pointed at vertex 0 so that the distinct endpoints are few: the outline's.
+    endpoints = jnp.where(edges.active[None], jnp.stack([edges.first, edges.second]), 0)
+    distinct, inverse = jnp.unique(
+        endpoints.reshape(-1), size=outline_budget + 1, fill_value=-1, return_inverse=True
+    )
+    overflow = overflow.at[1].set(overflow[1] | (distinct[-1] >= 0))
+    derivative = _vertex_jacobian(
+        model, bases, jnp.maximum(distinct, 0), frame_flat, face_flat, camera
+    )  # (U, 3, P + S)
     fixed_pos_h = jax.lax.stop_gradient(pos_h)
-    safe_ids = jnp.maximum(vertex_ids, 0)
-    # Unused slots scatter out of bounds, where mode="drop" discards them.
-    scatter_ids = jnp.where(vertex_ids >= 0, vertex_ids, fixed_pos_h.shape[0])
+    first, second = fixed_pos_h[edges.first], fixed_pos_h[edges.second]
 
-    def outline_residual(x, shared):
-        face = _unflat_face(shared)
-        rest = (
-            model.template[safe_ids]
-            + jnp.tensordot(face.identity, model.identity_basis[:, safe_ids], axes=1)
-            + jnp.tensordot(x[6:], model.expression_basis[:, safe_ids], axes=1)
-        )
-        posed = jnp.exp(face.log_scale) * rest @ rotation_matrix(x[:3]).T + x[3:6][None]
-        rows_h, _ = with_focal(camera, _unflat_camera(shared)).project(posed)
-        pos_h_outline = fixed_pos_h.at[scatter_ids].set(rows_h, mode="drop")
-        values = antialias_pixels(hard, fragments, pos_h_outline, faces, neighbors,
-                                  pixels)[:, 0]  # fmt: skip
-        return outline_scale * (values - outline_target)
+    def blended(first, second):
+        return outline_scale * blend_pixel_edges(edges, hard, first, second)[:, 0]
 
-    jac_x, jac_s = jax.jacfwd(outline_residual, argnums=(0, 1))(frame_flat, face_flat)
+    def column(vertex_tangent):  # (U, 3): the distinct endpoints' motion along one parameter
+        tangent = vertex_tangent[inverse.reshape(endpoints.shape)]  # (2, M, 4, 3)
+        return jax.jvp(blended, (first, second), (tangent[0], tangent[1]))[1]
+
+    jac = jax.vmap(column, in_axes=2, out_axes=1)(derivative)
+    jac_x, jac_s = jac[:, : frame_flat.shape[0]], jac[:, frame_flat.shape[0] :]
     r = jnp.where(valid, residual.reshape(-1)[pixels], 0.0)
     blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
     return cost, overflow, blocks
@@ -607,7 +654,8 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
     if masks is not None:
         mask_cost, mask_overflow, (ma, mb, mc, mgx, mgs) = jax.lax.map(
             lambda item: _mask_terms(
-                item[0], face_flat, item[1], item[2], item[3], masks.neighbors, model, config,
+                item[0], face_flat, item[1], item[2], item[3], masks.neighbors, masks.bases,
+                model, config,
                 max_tiles, outline_budget,
             ),
             (frames_flat, masks.cameras, masks.target, masks.weight),
@@ -895,7 +943,7 @@ def _finish(model, params, observations, masks, config, start, steps, cost, resu
     """Return the ``CoarseFit`` record: per-frame landmark RMSE and mask IoU, warnings."""
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(params)):
         raise SunstageError("the coarse fit diverged (NaN parameters); check the landmarks")
-    predicted = project_landmarks(model, params, observations.cameras)
+    predicted = eqx.filter_jit(project_landmarks)(model, params, observations.cameras)
     used = fitted_landmarks(config)
     squared = jnp.sum((predicted[:, used] - observations.landmarks[:, used]) ** 2, axis=-1)
     rmse = jnp.where(observations.valid, jnp.sqrt(jnp.mean(squared, axis=-1)), jnp.nan)

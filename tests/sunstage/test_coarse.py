@@ -216,3 +216,73 @@ def test_adam_path_descends_the_same_cost_and_stops_on_request(model):
     assert costs[-1] < 0.9 * costs[0] and costs[-1] < min(costs[:10])
     lm = coarse_fit(model, observations, CoarseConfig())
     assert lm.cost < costs[-1]  # the structured solver reaches a lower cost
+
+
+def test_silhouette_normal_equations_match_forward_mode_through_all_vertices(model):
+    """The outline Jacobian (endpoint derivatives written out) against plain jacfwd of the
+    renderer's antialias_pixels through every posed vertex."""
+    from renderer.antialias import antialias_pixels
+    from sunstage.coarse import (
+        _coverage,
+        _flat_frames,
+        _flat_shared,
+        _mask_terms,
+        _outline_pixels,
+        _posed_vertices,
+        _tile_budget,
+        _unflat_camera,
+        _unflat_face,
+        mask_observations,
+    )
+
+    rng = np.random.default_rng(8)
+    truth, cameras = _rig(model, 2, rng, expression_scale=0.2)
+    identity = jnp.asarray(rng.normal(0, 0.5, model.n_identity), jnp.float32)
+    truth = CoarseParams(FaceParams(identity, jnp.asarray(0.02)), truth.frames,
+                         CameraParams(jnp.asarray(0.03)))  # fmt: skip
+    masks = _render_masks(model, truth, cameras)
+    observed = mask_observations(model, masks, cameras, 64)
+    frames = _flat_frames(truth.frames) + jnp.asarray(rng.normal(0, 0.01, (2, 58)), jnp.float32)
+    shared = _flat_shared(truth.face, truth.camera)
+    camera = jax.tree.map(lambda leaf: leaf[0], observed.cameras)
+    target, weight = observed.target[0], observed.weight[0]
+    config = CoarseConfig()
+    tiles = _tile_budget(model, frames, shared, observed.cameras)
+    _, _, (a, b, c, g_x, g_s) = jax.jit(
+        lambda x, s: _mask_terms(
+            x,
+            s,
+            camera,
+            target,
+            weight,
+            observed.neighbors,
+            observed.bases,
+            model,
+            config,
+            tiles,
+            512,
+        )
+    )(frames[0], shared)
+
+    def reference(x, s):
+        _, fragments, hard, _ = _coverage(x, s, camera, observed.neighbors, model, tiles)
+        pixels, valid, _ = _outline_pixels(fragments.mask, 512)
+        scale = jnp.where(valid, jnp.sqrt(config.mask_weight * weight).reshape(-1)[pixels], 0.0)
+
+        def residual(x, s):
+            posed = _posed_vertices(model, _unflat_face(s), x)
+            pos_h, _ = with_focal(camera, _unflat_camera(s)).project(posed)
+            values = antialias_pixels(hard, fragments, pos_h, model.faces, observed.neighbors,
+                                      pixels)[:, 0]  # fmt: skip
+            return scale * (values - target.reshape(-1)[pixels])
+
+        jac_x, jac_s = jax.jacfwd(residual, argnums=(0, 1))(x, s)
+        r = residual(x, s)
+        return jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r
+
+    expected = jax.jit(reference)(frames[0], shared)
+    assert float(jnp.abs(expected[0]).max()) > 1.0  # the outline does move with the pose
+    for got, want in zip((a, b, c, g_x, g_s), expected, strict=True):
+        np.testing.assert_allclose(
+            np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3 * float(jnp.abs(want).max())
+        )
