@@ -1,9 +1,11 @@
-"""Coarse fit: head pose, shared identity and scale, per-frame expression, from landmarks.
+"""Coarse fit: head pose, shared identity and scale, per-frame expression, from landmarks
+and masks.
 
 The paper's first stage runs Adam for 2,000 epochs. Here it is one nonlinear least-squares
 problem solved by Levenberg-Marquardt, written here rather than taken from optimistix
 because the solve must exploit the problem's block structure: each frame's residuals touch
-only its own pose and expression plus the ~80 shared unknowns (identity, scale). Each step
+only its own pose and expression plus the ~82 shared unknowns (identity, scale, focal
+refinement when freed). Each step
 eliminates the per-frame blocks of the normal equations (vmapped Cholesky of ~58x58
 blocks) and solves the Schur complement in the shared unknowns exactly. Measured on 20
 frames: optimistix LM with dense QR took 70 s (the Jacobian has 1,241 columns; 11,681 for
@@ -13,10 +15,16 @@ error; the Schur step reaches the dense solution's accuracy in 7.7 s.
 
 A second pass adds a silhouette term: the head's antialiased coverage, rendered at a
 reduced resolution, against the capture's skin masks (1 on skin, 0 on background). Its
-Jacobian is taken only at the outline pixels (``renderer.antialias.antialias_pixels``) and
-only through the vertices they see, and frames are rendered one at a time (``lax.map``).
-Each step evaluates cost and normal equations at the trial point in one pass, reused by
-the next step when accepted.
+Jacobian is taken only at the outline pixels (``renderer.antialias.pixel_edges`` and
+``blend_pixel_edges``), through the endpoints of the edges they blend across, whose
+derivatives are written out (:func:`_vertex_jacobian`); frames are rendered one at a time
+(``lax.map``). Each step evaluates cost and normal equations at the trial point in one
+pass, reused by the next step when accepted. On the standard capture (200 frames) the
+silhouette pass takes the median head-rotation error from 2.5 to 1.5 degrees and the skin
+IoU from 0.92 to 0.98, in about 45 s in all on this 2-core CPU.
+
+``solver.method = "adam"`` (the ``paper`` config) instead runs full-batch Adam on the same
+cost (:func:`_total_cost`), for comparison with the paper's schedule.
 
 Initialisation is per-frame PnP (``cv2.solvePnP``) of the mean shape's landmarks, with the
 scale set from an inter-ocular distance prior. Residuals: robust (pseudo-Huber) landmark
@@ -222,14 +230,20 @@ def initial_params(model, observations: LandmarkObservations, config: CoarseConf
                     [0, 0, 1],
                 ]
             )
-            ok, rvec, tvec = cv2.solvePnP(
-                object_points[used], landmarks[i, used], intrinsics, None, flags=cv2.SOLVEPNP_EPNP
-            )
-            if ok:
+            # RANSAC so that a detector's wild points do not set the starting pose; the
+            # mean shape is itself ~3 px off a real face, hence the loose inlier radius.
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                object_points[used], landmarks[i, used], intrinsics, None,
+                reprojectionError=3.0 * config.robust_threshold_px, flags=cv2.SOLVEPNP_EPNP,
+            )  # fmt: skip
+            if ok and inliers is not None and len(inliers) >= 6:
+                keep = used[inliers[:, 0]]
                 ok, rvec, tvec = cv2.solvePnP(
-                    object_points[used], landmarks[i, used], intrinsics, None, rvec, tvec,
+                    object_points[keep], landmarks[i, keep], intrinsics, None, rvec, tvec,
                     useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
                 )  # fmt: skip
+            else:
+                ok = False
             if not ok or tvec[2, 0] <= 0:
                 raise SunstageError(
                     f"frame {i}: the landmarks cannot be explained by a head in front of the "
@@ -279,11 +293,27 @@ def project_landmarks(
     return jax.vmap(lambda camera, points: camera.pixels(points))(cameras, world)
 
 
+def _cauchy(r, delta):
+    """Return residuals whose squares are the Cauchy loss ``d^2 log(1 + (r/d)^2)`` of ``r``.
+
+    Redescending: a landmark many ``delta`` off pulls less the further off it is, so a
+    detector's few wild points cannot drag the pose (pseudo-Huber still pulls with
+    constant force: five 30 px outliers per frame left 6 degrees of rotation error).
+    """
+    u = (r / delta) ** 2
+    # log1p(u) / u -> 1 at u = 0; the series keeps it finite and smooth there.
+    ratio = jnp.where(u < 1e-4, 1.0 - u / 2.0, jnp.log1p(u) / jnp.where(u < 1e-4, 1.0, u))
+    return r * jnp.sqrt(ratio)
+
+
 def _pseudo_huber(r, delta):
     """Return residuals whose squares are the pseudo-Huber loss of ``r`` (robust to outliers)."""
     # r sqrt(2 / (1 + sqrt(1 + (r/d)^2))) squares to 2 d^2 (sqrt(1 + (r/d)^2) - 1) but has no
     # cancellation or sqrt-at-zero: the naive form has an infinite derivative at small r.
     return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + (r / delta) ** 2)))
+
+
+ROBUST_LOSSES = {"cauchy": _cauchy, "pseudo_huber": _pseudo_huber}
 
 
 def _frame_residuals(frame, face, camera_params, previous, following, has_previous,
@@ -303,7 +333,7 @@ def _frame_residuals(frame, face, camera_params, previous, following, has_previo
     delta = config.robust_threshold_px / config.landmark_sigma_px
     smooth = math.sqrt(config.expression_smoothness_weight)
     return {
-        "landmarks": jnp.where(valid, _pseudo_huber(error, delta), 0.0),
+        "landmarks": jnp.where(valid, ROBUST_LOSSES[config.robust_loss](error, delta), 0.0),
         "expression_prior": math.sqrt(config.expression_prior_weight) * frame.expression,
         "previous": jnp.where(has_previous, smooth * (frame.expression - previous), 0.0),
         "following": jnp.where(has_following, smooth * (following - frame.expression), 0.0),

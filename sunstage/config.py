@@ -75,6 +75,7 @@ class CoarseConfig:
     )
     landmark_sigma_px: float = 1.5
     robust_threshold_px: float = 4.0
+    robust_loss: Literal["cauchy", "pseudo_huber"] = "cauchy"
     use_jawline: bool = False
     # From landmarks alone, identity and expression trade against head pitch: weak priors
     # (1 for identity, 3 for expression) took the standard capture's median head-rotation

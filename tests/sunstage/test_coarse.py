@@ -286,3 +286,24 @@ def test_silhouette_normal_equations_match_forward_mode_through_all_vertices(mod
         np.testing.assert_allclose(
             np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3 * float(jnp.abs(want).max())
         )
+
+
+def test_outlier_landmarks_do_not_drag_the_fit(model):
+    rng = np.random.default_rng(9)
+    truth, cameras = _rig(model, 6, rng)
+    landmarks = np.array(project_landmarks(model, truth, cameras))
+    landmarks += rng.normal(0, 1.0, landmarks.shape)
+    # Detector failures: in half the frames, four points 40 px off in random directions.
+    for frame in (0, 2, 4):
+        points = rng.choice(np.arange(17, 68), 4, replace=False)
+        angles = rng.uniform(0, 2 * np.pi, 4)
+        landmarks[frame, points] += 40.0 * np.stack([np.cos(angles), np.sin(angles)], -1)
+    observations = LandmarkObservations(
+        jnp.asarray(landmarks, jnp.float32), jnp.ones(6, bool), cameras, jnp.arange(6)
+    )
+    robust = coarse_fit(model, observations, CoarseConfig())
+    plain = coarse_fit(model, observations, CoarseConfig(robust_threshold_px=1e4))
+    robust_error = _rotation_error_deg(robust.params.frames.rotation, truth.frames.rotation)
+    plain_error = _rotation_error_deg(plain.params.frames.rotation, truth.frames.rotation)
+    assert np.median(robust_error) < 1.5
+    assert np.median(robust_error) < 0.6 * np.median(plain_error)
