@@ -6,7 +6,7 @@ the default config's wall time, landmark RMSE (against the noisy and the noisele
 landmarks), skin-mask IoU, median head-rotation error, surface distance and scale error
 against the ground truth; then the ``paper`` config (Adam, the supplementary's learning
 rates) on the same inputs, until it reaches the default's final cost or runs out of time
-(50.5x the default's time, just past the goal of 50x; quick: 20x), reported as a time
+(50.5x the default's time, just past the goal of 50x; quick: 10x), reported as a time
 ratio (a lower bound when the cost is not reached). Writes ``coarse.json`` and the
 cost-vs-time chart ``coarse.png``.
 The capture is generated once into ``out_dir/captures/`` and reused.
@@ -106,7 +106,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     lm_fit, lm_trace = traced("default")
     lm = summary(lm_fit)
     # Just past the goal: stopping there shows the ratio is at least 50 without an hour more.
-    cap_s = (20.0 if quick else 50.5) * lm_fit.seconds
+    cap_s = (10.0 if quick else 50.5) * lm_fit.seconds
     adam_fit, adam_trace = traced(
         "paper", stop=lambda seconds, cost: cost <= lm_fit.cost or seconds > cap_s
     )
