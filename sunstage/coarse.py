@@ -202,8 +202,15 @@ def _camera_at(cameras: PinholeCamera, index) -> PinholeCamera:
 
 
 def fitted_landmarks(config: CoarseConfig) -> np.ndarray:
-    """Return the indices of the landmarks the fit uses (the inner 51 unless configured)."""
-    return np.arange(68) if config.use_jawline else np.arange(17, 68)
+    """Return the indices of the landmarks the fit uses (weight > 0; by default the inner 51)."""
+    return np.flatnonzero(landmark_weights(config) > 0)
+
+
+def landmark_weights(config: CoarseConfig) -> np.ndarray:
+    """Return ``(68,)`` the weight of each iBUG landmark's residual."""
+    weights = np.full(68, config.inner_weight)
+    weights[list(JAWLINE)] = config.jawline_weight
+    return weights
 
 
 def initial_params(model, observations: LandmarkObservations, config: CoarseConfig) -> CoarseParams:
@@ -327,13 +334,18 @@ def _frame_residuals(frame, face, camera_params, previous, following, has_previo
         camera=camera_params,
     )
     cameras = jax.tree.map(lambda leaf: leaf[None], camera)
-    used = jnp.asarray(fitted_landmarks(config))
+    used = fitted_landmarks(config)
+    weight = np.sqrt(landmark_weights(config)[used])[:, None]
+    used = jnp.asarray(used)
     predicted = project_landmarks(model, params, cameras)[0, used]
     error = (predicted - landmarks[used]) / config.landmark_sigma_px
+    # The weight scales the robust residual, so a landmark's threshold is unchanged.
     delta = config.robust_threshold_px / config.landmark_sigma_px
     smooth = math.sqrt(config.expression_smoothness_weight)
     return {
-        "landmarks": jnp.where(valid, ROBUST_LOSSES[config.robust_loss](error, delta), 0.0),
+        "landmarks": jnp.where(
+            valid, weight * ROBUST_LOSSES[config.robust_loss](error, delta), 0.0
+        ),
         "expression_prior": math.sqrt(config.expression_prior_weight) * frame.expression,
         "previous": jnp.where(has_previous, smooth * (frame.expression - previous), 0.0),
         "following": jnp.where(has_following, smooth * (following - frame.expression), 0.0),

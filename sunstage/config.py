@@ -76,7 +76,11 @@ class CoarseConfig:
     landmark_sigma_px: float = 1.5
     robust_threshold_px: float = 4.0
     robust_loss: Literal["cauchy", "pseudo_huber"] = "cauchy"
-    use_jawline: bool = False
+    # Per-landmark weights by group: the jawline (iBUG 0-16) is where detectors slide along
+    # the cheek's outline, so by default it is left out (the inner 51 points); the
+    # silhouette term constrains the jaw instead.
+    jawline_weight: float = 0.0
+    inner_weight: float = 1.0
     # From landmarks alone, identity and expression trade against head pitch: weak priors
     # (1 for identity, 3 for expression) took the standard capture's median head-rotation
     # error to 14.5 degrees; these (identity per frame) give 2.5 with 0.85 px landmark error.
@@ -107,6 +111,8 @@ class CoarseConfig:
     def __post_init__(self):
         if self.landmark_sigma_px <= 0 or self.robust_threshold_px <= 0:
             raise ConfigError("coarse.landmark_sigma_px and robust_threshold_px must be positive")
+        if self.jawline_weight < 0 or self.inner_weight <= 0:
+            raise ConfigError("coarse.jawline_weight must be >= 0 and inner_weight > 0")
         if self.mask_weight < 0 or self.mask_resolution < 16 or self.mask_max_pixels < 64:
             raise ConfigError(
                 "coarse.mask_weight must be >= 0, mask_resolution >= 16, mask_max_pixels >= 64"

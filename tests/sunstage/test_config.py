@@ -19,7 +19,7 @@ def test_default_config_loads_and_round_trips(tmp_path):
         ("[coarse]\nlandmark_sigma = 1.0\n", "unknown config key coarse.landmark_sigma"),
         ("[coarse.solver]\nmethod = 'newton'\n", "coarse.solver.method must be one of"),
         ("[coarse.solver]\nmax_steps = 'many'\n", "coarse.solver.max_steps must be an integer"),
-        ("[coarse]\nuse_jawline = 1\n", "coarse.use_jawline must be true or false"),
+        ("[coarse]\njawline_weight = true\n", "coarse.jawline_weight must be a number"),
         ("[coarse.solver]\nmax_steps = 0\n", "max_steps must be at least 1"),
         ("typo = 3\n", "valid keys here: name, coarse"),
         ("[coarse\n", "not valid TOML"),
