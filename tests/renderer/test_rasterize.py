@@ -49,7 +49,7 @@ def test_matches_numpy_reference(kind, tile):
     )
     tri_id = np.asarray(fragments.triangle_id)
     decided = ~ambiguous
-    min_coverage = {"small": 0.1, "sliver": 0.015, "large": 0.5}[kind]
+    min_coverage = {"small": 0.1, "sliver": 0.03, "large": 0.5}[kind]
     assert (ref_id >= 0).mean() > min_coverage
     assert np.array_equal(tri_id[decided], ref_id[decided])
     assert ambiguous.mean() < 0.02
