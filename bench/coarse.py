@@ -77,7 +77,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         def progress(name, step, cost):
             if step is None:
                 return
-            trace.append((round(time.perf_counter() - start, 3), float(cost)))
+            trace.append((round(time.perf_counter() - start, 3), float(cost), name))
             if stop is not None and stop(trace[-1][0], float(cost)):
                 raise StopFit
 
@@ -158,13 +158,18 @@ def _chart(result: dict, path: pathlib.Path) -> None:
     from sunstage.io import write_bytes_from_figure
 
     figure, axis = plt.subplots(figsize=(6, 4), dpi=120)
-    for name, label in (
-        ("levenberg_marquardt", "default (Schur LM)"),
-        ("paper_adam", "paper (Adam)"),
+    lm = result["traces"]["levenberg_marquardt"]
+    # The landmark pass's cost leaves out the silhouette term: drawn apart, not joined.
+    for landmark_pass, style, label in (
+        (True, ":", "default, landmark pass (no silhouette term)"),
+        (False, "-", "default (Schur LM), silhouette pass"),
     ):
-        trace = np.array(result["traces"][name])
-        if len(trace):
-            axis.loglog(trace[:, 0], trace[:, 1], label=label)
+        points = [(t, c) for t, c, name in lm if (name == "landmarks") == landmark_pass]
+        if points:
+            axis.loglog(*zip(*points, strict=True), style, color="C0", label=label)
+    adam = [(t, c) for t, c, _ in result["traces"]["paper_adam"]]
+    if adam:
+        axis.loglog(*zip(*adam, strict=True), color="C1", label="paper (Adam), all terms")
     axis.axhline(result["levenberg_marquardt"]["cost"], color="grey", lw=0.8, ls="--")
     axis.set_xlabel("wall time (s, this machine)")
     axis.set_ylabel("cost (landmarks + silhouette + priors)")
