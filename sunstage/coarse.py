@@ -63,6 +63,7 @@ from sunstage.params import (
     FrameParams,
     free_mask,
     leaf_names,
+    named_arrays,
     rotation_matrix,
 )
 
@@ -129,8 +130,10 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
                 f"a mask is {mask.shape[1]}x{mask.shape[0]} but the frames are "
                 f"{cameras.width}x{cameras.height}"
             )
+        # The capture format's rule, as sunstage.metrics.skin_iou reads it: 255 skin,
+        # 128 ignored, anything else background.
         skin = (mask == MASK_SKIN).astype(np.float32)
-        known = skin + (mask < MASK_IGNORE // 2).astype(np.float32)
+        known = (mask != MASK_IGNORE).astype(np.float32)
         skin = cv2.resize(skin, (width, height), interpolation=cv2.INTER_AREA)
         known = cv2.resize(known, (width, height), interpolation=cv2.INTER_AREA)
         targets.append(np.where(known > 0, skin / np.maximum(known, 1e-6), 0.0))
@@ -636,15 +639,7 @@ def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig,
                    jnp.asarray(rates.log_scale, jnp.float32)),
         CameraParams(jnp.asarray(rates.log_focal, jnp.float32)),
     )  # fmt: skip
-    frame_free = _flat_frames(
-        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.frames, params.frames)
-    )
-    shared_free = _flat_shared(
-        *jax.tree.map(
-            lambda m, x: jnp.full_like(x, float(m)), (mask.face, mask.camera),
-            (params.face, params.camera),
-        )
-    )  # fmt: skip
+    frame_free, shared_free = _free_vectors(mask, params)
     flat = (_flat_frames(params.frames), _flat_shared(params.face, params.camera))
     lr = (frame_rates * frame_free, shared_rates * shared_free)
     max_tiles = 0 if masks is None else _tile_budget(model, flat[0], flat[1], masks.cameras)
@@ -755,6 +750,12 @@ def _max_tile_need(frames_flat, face_flat, cameras, model):
     return jnp.max(jax.vmap(need)(frames_flat, cameras))
 
 
+def _free_vectors(mask: CoarseParams, params: CoarseParams):
+    """Return ``(frame_free (N, P), shared_free (S,))``: 1.0 where a flat unknown is free."""
+    ones = jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask, params)
+    return _flat_frames(ones.frames), _flat_shared(ones.face, ones.camera)
+
+
 def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
               scale_centre, masks: MaskObservations | None = None,
               max_steps: int | None = None, on_step=None):  # fmt: skip
@@ -763,14 +764,8 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
     ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
     frames = _flat_frames(params.frames)
     face = _flat_shared(params.face, params.camera)
-    frame_free = _flat_frames(
-        jax.tree.map(lambda m, x: jnp.full_like(x, float(m)), mask.frames, params.frames)
-    )[0]
-    shared_free = jax.tree.map(
-        lambda m, x: jnp.full_like(x, float(m)), (mask.face, mask.camera),
-        (params.face, params.camera),
-    )  # fmt: skip
-    face_free = _flat_shared(*shared_free)
+    frame_free, face_free = _free_vectors(mask, params)
+    frame_free = frame_free[0]  # the same for every frame
     max_tiles = 0 if masks is None else _tile_budget(model, frames, face, masks.cameras)
     # Outline pixels per frame whose Jacobian is computed: the work is per budget slot, so
     # start near a head's outline length (~4.2 pixels per pixel of width, both sides of
@@ -876,17 +871,16 @@ def _skin_images(frames_flat, face_flat, cameras, is_skin, model, max_tiles: int
 
 
 def mask_iou(predicted: np.ndarray, masks) -> np.ndarray:
-    """Return ``(N,)`` IoU of predicted skin with each mask's skin (255), over the pixels the
-    mask does not ignore; NaN for frames without a mask."""
-    ious = np.full(len(masks), np.nan)
-    for i, mask in enumerate(masks):
-        if mask is None:
-            continue
-        known = (mask == MASK_SKIN) | (mask < MASK_IGNORE // 2)
-        truth = mask == MASK_SKIN
-        union = np.sum((predicted[i] | truth) & known)
-        ious[i] = np.sum(predicted[i] & truth & known) / max(union, 1)
-    return ious
+    """Return ``(N,)`` :func:`sunstage.metrics.skin_iou` of each frame's predicted skin with
+    its mask; NaN for frames without a mask."""
+    from sunstage.metrics import skin_iou  # trimesh and scipy: only when scoring
+
+    return np.array(
+        [
+            np.nan if mask is None else skin_iou(np.asarray(predicted[i]), mask)
+            for i, mask in enumerate(masks)
+        ]
+    )
 
 
 def coarse_fit(
@@ -1058,8 +1052,7 @@ class _Checkpoint:
         self.fingerprint = fingerprint
 
     def save(self, pass_index: int, params: CoarseParams) -> None:
-        arrays = {name: np.asarray(leaf) for name, leaf in
-                  zip(leaf_names(params), jax.tree.leaves(params), strict=True)}  # fmt: skip
+        arrays = named_arrays(params)
         arrays["pass_index"] = np.asarray(pass_index)
         arrays["fingerprint"] = np.asarray(self.fingerprint)
         write_npz(self.path, arrays)
@@ -1092,8 +1085,7 @@ def save_coarse_fit(fit: CoarseFit, directory: Path, frame_indices=None) -> None
     params = fit.params
     count = int(fit.valid.shape[0])
     indices = np.arange(count) if frame_indices is None else np.asarray(frame_indices)
-    arrays = {name: np.asarray(leaf) for name, leaf in
-              zip(leaf_names(params), jax.tree.leaves(params), strict=True)}  # fmt: skip
+    arrays = named_arrays(params)
     arrays.update(
         frame_index=indices.astype(np.int32),
         landmark_rmse_px=np.asarray(fit.landmark_rmse_px),

@@ -10,6 +10,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from sunstage.errors import SunstageError
@@ -57,6 +58,14 @@ def leaf_names(tree) -> list[str]:
     """Return the dotted name of every array leaf of a parameter pytree, in leaf order."""
     paths, _ = jax.tree_util.tree_flatten_with_path(tree)
     return [".".join(str(getattr(k, "name", k)) for k in path) for path, _ in paths]
+
+
+def named_arrays(tree) -> dict[str, np.ndarray]:
+    """Return every array leaf as NumPy by dotted name (what ``.npz`` files store)."""
+    return {
+        name: np.asarray(leaf)
+        for name, leaf in zip(leaf_names(tree), jax.tree.leaves(tree), strict=True)
+    }
 
 
 def free_mask(tree, names: tuple[str, ...] | list[str]):
