@@ -25,6 +25,8 @@ def antialias(
     pos_h: Float[Array, "V 3"],
     faces: Int[Array, "F 3"],
     neighbors: Int[Array, "F 3"],
+    *,
+    max_pixels: int | None = None,
 ) -> Float[Array, "H W C"]:
     """Return ``color`` with silhouette edges antialiased (and differentiable in ``pos_h``).
 
@@ -35,6 +37,12 @@ def antialias(
         faces: ``(F, 3)`` triangles that were rasterized.
         neighbors: ``(F, 3)`` from :func:`renderer.geometry.triangle_neighbors`: an edge is
             a silhouette when it has no neighbour or its neighbour faces the other way.
+        max_pixels: static number of pixels that may blend. Only pixels next to a
+            background pixel or to a triangle with a silhouette edge can, a few per outline
+            pixel; they are listed and blended by :func:`antialias_pixels`, so the work
+            scales with the outline, not the image. When more pixels qualify than fit,
+            the whole image is blended instead (same result, slower). Default: a sixteenth
+            of the image.
 
     Interior edges between triangles facing the same way are left alone, as in nvdiffrast,
     so smooth surfaces get no spurious gradients at their triangle boundaries. One addition:
@@ -42,6 +50,46 @@ def antialias(
     is not itself a silhouette edge, because the outline of a smooth mesh lies in triangles
     too foreshortened to cover a pixel centre (without this, a sphere's coverage had 6% of
     its true size derivative).
+    """
+    height, width, channels = color.shape
+    faces = jnp.asarray(faces, jnp.int32)
+    neighbors = jnp.asarray(neighbors, jnp.int32)
+    if max_pixels is None:
+        max_pixels = max(256, height * width // 16)
+    max_pixels = min(max_pixels, height * width)
+    candidates = _blend_candidates(fragments.triangle_id, pos_h, faces, neighbors).reshape(-1)
+    count = jnp.sum(candidates)
+    # Unused slots point past the image: their blends are computed at pixel 0 (any valid
+    # pixel) and then dropped by the scatter, so they add neither values nor gradients.
+    (listed,) = jnp.nonzero(candidates, size=max_pixels, fill_value=height * width)
+
+    def sparse(color):
+        values = antialias_pixels(
+            color, fragments, pos_h, faces, neighbors, jnp.minimum(listed, height * width - 1)
+        )
+        flat = color.reshape(-1, channels).at[listed].set(values, mode="drop")
+        return flat.reshape(color.shape)
+
+    # Rematerialised: otherwise the reverse pass of the cond makes the sparse branch fill
+    # the dense branch's residuals (dozens of image-sized arrays) with zeros on every call.
+    @jax.checkpoint
+    def dense(color):
+        return antialias_dense(color, fragments, pos_h, faces, neighbors)
+
+    return jax.lax.cond(count > max_pixels, dense, sparse, color)
+
+
+def antialias_dense(
+    color: Float[Array, "H W C"],
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    neighbors: Int[Array, "F 3"],
+) -> Float[Array, "H W C"]:
+    """Return what :func:`antialias` returns, computed for every pixel pair of the image.
+
+    The reference the listed-pixel path is tested against, and its fallback when more
+    pixels qualify than its budget holds.
     """
     faces = jnp.asarray(faces, jnp.int32)
     neighbors = jnp.asarray(neighbors, jnp.int32)
@@ -55,6 +103,29 @@ def antialias(
     for axis in (0, 1):
         out = _blend_axis(out, color, tri_id, depth, geometry, axis)
     return out
+
+
+def _blend_candidates(tri_id, pos_h, faces, neighbors):
+    """Return ``(H, W)``: the pixels :func:`antialias` may change (a superset, no gradient).
+
+    A pair blends only when its pixels see different triangles and the occluder is one of
+    them with the background behind it or with a silhouette edge; a pixel may change when
+    it belongs to such a pair with any of its four neighbours.
+    """
+    facing = _facing(pos_h, faces)
+    neighbor_facing = facing[jnp.maximum(neighbors, 0)]
+    has_silhouette = jnp.any((neighbors < 0) | (neighbor_facing != facing[:, None]), axis=1)
+    # Background is "special" too: any pair with it may blend.
+    special = jnp.where(tri_id >= 0, has_silhouette[jnp.maximum(tri_id, 0)], True)
+
+    def pairs(axis):
+        a, b = _slice(axis, 0, -1), _slice(axis, 1, None)
+        blends = (tri_id[a] != tri_id[b]) & (special[a] | special[b])
+        before, after = [(0, 0), (0, 0)], [(0, 0), (0, 0)]
+        before[axis], after[axis] = (0, 1), (1, 0)
+        return jnp.pad(blends, after) | jnp.pad(blends, before)
+
+    return pairs(0) | pairs(1)
 
 
 class PixelEdges(eqx.Module):

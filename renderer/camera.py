@@ -11,6 +11,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from renderer.geometry import safe_normalize
+
 # Changes OpenGL camera axes (y up, looking down -z) into OpenCV ones (y down, looking down +z).
 _GL_TO_CV = jnp.diag(jnp.array([1.0, -1.0, -1.0, 1.0]))
 
@@ -90,7 +92,7 @@ class PinholeCamera(_Camera):
 
     def view_directions(self, points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
         """Return unit vectors from world ``points`` toward the camera centre."""
-        return _normalize(self.center.reshape((1,) * (points.ndim - 1) + (3,)) - points)
+        return safe_normalize(self.center.reshape((1,) * (points.ndim - 1) + (3,)) - points)
 
 
 def pinhole_from_c2w_gl(

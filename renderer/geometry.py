@@ -21,10 +21,26 @@ def dot(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, ...]
 
 def safe_normalize(v: Float[Array, "... 3"], eps: float = 1e-12) -> Float[Array, "... 3"]:
     """Return ``v / |v|`` with zero vectors mapped to zero and finite gradients everywhere."""
-    squared = dot(v, v)[..., None]
+    return jnp.stack(normalize_planes(planes(v), eps), axis=-1)
+
+
+def planes(v: Float[Array, "... C"]) -> list[Float[Array, ...]]:
+    """Return the components of ``v`` (last axis) as separate arrays.
+
+    Per-pixel code is written on such planes: XLA on CPU turns the reverse pass of a
+    ``(..., 1) * (..., 3)`` broadcast into a reduction over the size-3 axis that it does not
+    fuse, which made shading's gradient ~5x slower than the same arithmetic on planes.
+    """
+    return [v[..., c] for c in range(v.shape[-1])]
+
+
+def normalize_planes(v: list[Array], eps: float = 1e-12) -> list[Array]:
+    """Return :func:`safe_normalize` of a vector given as component planes."""
+    squared = sum(c * c for c in v)
     nonzero = squared > eps * eps
     # Double where: the rsqrt never sees a zero, so its gradient stays finite too.
-    return jnp.where(nonzero, v * jax.lax.rsqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
+    inverse = jnp.where(nonzero, jax.lax.rsqrt(jnp.where(nonzero, squared, 1.0)), 0.0)
+    return [c * inverse for c in v]
 
 
 def face_normals(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"]) -> Float[Array, "F 3"]:

@@ -32,13 +32,13 @@ def interpolate(
     # gradient is a single row scatter-add (separate small gathers dominate on CPU).
     table = attributes[jnp.asarray(faces)].reshape(-1, 3 * channels)
     corners = table[safe_id]  # (H, W, 3 C)
-    bary = fragments.barycentrics
-    values = (
-        bary[..., 0:1] * corners[..., :channels]
-        + bary[..., 1:2] * corners[..., channels : 2 * channels]
-        + bary[..., 2:3] * corners[..., 2 * channels :]
-    )
-    return jnp.where(covered[..., None], values, 0.0)
+    b0, b1, b2 = (fragments.barycentrics[..., k] for k in range(3))
+    # Channel by channel (see renderer.geometry.planes): no broadcast of the barycentrics.
+    values = [
+        b0 * corners[..., c] + b1 * corners[..., channels + c] + b2 * corners[..., 2 * channels + c]
+        for c in range(channels)
+    ]
+    return jnp.where(covered[..., None], jnp.stack(values, axis=-1), 0.0)
 
 
 def sample_texture(
@@ -55,23 +55,31 @@ def sample_texture(
     lookups outside the texture behave: ``"clamp"`` to the edge texel or ``"repeat"``.
     Differentiable in both ``texture`` and ``uv``.
     """
-    height, width = texture.shape[:2]
+    height, width, channels = texture.shape
     x = uv[..., 0] * width - 0.5
     y = (1.0 - uv[..., 1]) * height - 0.5
     x0 = jnp.floor(x)
     y0 = jnp.floor(y)
-    fx = (x - x0)[..., None]
-    fy = (y - y0)[..., None]
-    x0 = x0.astype(jnp.int32)
-    y0 = y0.astype(jnp.int32)
-
-    def index(i, size):
-        if wrap == "repeat":
-            return jnp.mod(i, size)
-        return jnp.clip(i, 0, size - 1)
-
-    xa, xb = index(x0, width), index(x0 + 1, width)
-    ya, yb = index(y0, height), index(y0 + 1, height)
-    top = texture[ya, xa] * (1.0 - fx) + texture[ya, xb] * fx
-    bottom = texture[yb, xa] * (1.0 - fx) + texture[yb, xb] * fx
-    return top * (1.0 - fy) + bottom * fy
+    fx = x - x0
+    fy = y - y0
+    # Each texel's 2x2 block (itself, right, below, below-right) as one row of a table on
+    # the texture padded by one texel (edge copies for "clamp", wrapped for "repeat"): one
+    # row gather per lookup, whose gradient is one row scatter-add, instead of four.
+    padded = jnp.pad(texture, ((1, 1), (1, 1), (0, 0)), mode="edge" if wrap == "clamp" else "wrap")
+    blocks = jnp.concatenate(
+        [padded[:-1, :-1], padded[:-1, 1:], padded[1:, :-1], padded[1:, 1:]], axis=-1
+    ).reshape(-1, 4 * channels)
+    # Padded coordinates: texel i sits at i + 1; clamping to [0, size] keeps the block
+    # inside the padded texture and reproduces edge clamping exactly.
+    if wrap == "repeat":
+        col = jnp.mod(x0.astype(jnp.int32), width) + 1
+        row = jnp.mod(y0.astype(jnp.int32), height) + 1
+    else:
+        col = jnp.clip(x0, -1, width - 1).astype(jnp.int32) + 1
+        row = jnp.clip(y0, -1, height - 1).astype(jnp.int32) + 1
+    block = blocks[row * (width + 1) + col]  # (..., 4 C)
+    weights = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
+    values = [
+        sum(weights[k] * block[..., k * channels + c] for k in range(4)) for c in range(channels)
+    ]
+    return jnp.stack(values, axis=-1)

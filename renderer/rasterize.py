@@ -292,14 +292,15 @@ def _barycentrics(pos_h, depth, faces, tri_id):
     # a single row gather whose gradient is a single row scatter, then (H, W) planes.
     table = jnp.concatenate([pos_h, depth[:, None]], axis=1)[faces].reshape(-1, 12)
     rows_of_pixels = table[safe_id]  # (H, W, 12)
-    x, y, w, d = (rows_of_pixels[..., c::4] for c in range(4))  # (H, W, 3) each
+    # Corner k's u w, v w, w and depth are columns 4 k .. 4 k + 3, taken as (H, W) planes.
+    x, y, w, d = ([rows_of_pixels[..., 4 * k + c] for k in range(3)] for c in range(4))
     cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
     rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
     # Move the origin to the pixel centre, q_i = (x_i - u w_i, y_i - v w_i): then the edge
     # functions are 2x2 determinants of small numbers instead of cancelling products of
     # large ones, which keeps float32 barycentrics accurate on triangles hundreds of px wide.
-    qx = [x[..., k] - cols * w[..., k] for k in range(3)]
-    qy = [y[..., k] - rows * w[..., k] for k in range(3)]
+    qx = [x[k] - cols * w[k] for k in range(3)]
+    qy = [y[k] - rows * w[k] for k in range(3)]
 
     def edge(j, k):
         return qx[j] * qy[k] - qy[j] * qx[k]
@@ -309,7 +310,5 @@ def _barycentrics(pos_h, depth, faces, tri_id):
     # Double where: empty pixels divide by 1, so neither values nor gradients become NaN.
     safe_total = jnp.where(covered & (total != 0), total, 1.0)
     bary = [jnp.where(covered, v / safe_total, 0.0) for v in values]
-    z = jnp.where(
-        covered, bary[0] * d[..., 0] + bary[1] * d[..., 1] + bary[2] * d[..., 2], EMPTY_DEPTH
-    )
+    z = jnp.where(covered, bary[0] * d[0] + bary[1] * d[1] + bary[2] * d[2], EMPTY_DEPTH)
     return jnp.stack(bary, axis=-1), z

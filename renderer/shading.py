@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from renderer.geometry import dot, safe_normalize
+from renderer.geometry import normalize_planes, planes
 
 
 def blinn_phong(
@@ -35,18 +35,23 @@ def blinn_phong(
     away from the surface; arrays broadcast against each other. Shadowing is the caller's:
     multiply by :func:`renderer.shadow.sun_visibility`.
     """
-    n_dot_l = dot(normal, light_dir)
+    shape = jnp.broadcast_shapes(normal.shape, view_dir.shape, light_dir.shape)
+    n, v, light = (planes(jnp.broadcast_to(x, shape)) for x in (normal, view_dir, light_dir))
+    n_dot_l = sum(a * b for a, b in zip(n, light, strict=True))
     lit = n_dot_l > 0
-    cos_l = jnp.where(lit, n_dot_l, 0.0)[..., None]
-    half = safe_normalize(light_dir + view_dir)
-    n_dot_h = dot(normal, half)
+    cos_l = jnp.where(lit, n_dot_l, 0.0)
+    half = normalize_planes([a + b for a, b in zip(light, v, strict=True)])
+    n_dot_h = sum(a * b for a, b in zip(n, half, strict=True))
     facing = n_dot_h > 0
     # Double where: x ** s at x = 0 has a NaN gradient with respect to s.
     lobe = jnp.where(facing & lit, jnp.where(facing, n_dot_h, 1.0) ** shininess, 0.0)
     norm = k_s * (shininess + 2.0) / (2.0 * math.pi)
-    diffuse = albedo / math.pi * cos_l * light_rgb
-    specular = (norm * lobe)[..., None] * cos_l * light_rgb
-    return diffuse, specular
+    # Planes throughout (see renderer.geometry.planes): no per-pixel broadcast over RGB.
+    irradiance = planes(jnp.broadcast_to(light_rgb, shape))
+    reflectance = planes(jnp.broadcast_to(albedo, shape))
+    diffuse = [r / math.pi * cos_l * e for r, e in zip(reflectance, irradiance, strict=True)]
+    specular = [norm * lobe * cos_l * e for e in irradiance]
+    return jnp.stack(diffuse, axis=-1), jnp.stack(specular, axis=-1)
 
 
 def env_directions(height: int, width: int) -> tuple[Float[Array, "H W 3"], Float[Array, " H"]]:

@@ -1,11 +1,14 @@
 """Antialiasing: box-filtered coverage at silhouettes, and gradients that move outlines."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import trimesh
 
-from renderer.antialias import antialias, antialias_pixels
+from renderer.antialias import _blend_candidates, antialias, antialias_dense, antialias_pixels
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.geometry import triangle_neighbors
 from renderer.rasterize import rasterize, tile_count
@@ -117,8 +120,9 @@ def test_smooth_closed_outline_moves_with_the_vertices():
     assert abs(gradient - 2 * value) < 0.15 * 2 * value
 
 
-def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian():
-    """A sphere in front of a tilted square (inner occlusion edges and outlines, image borders)."""
+def _occlusion_scene():
+    """Return ``(shaded, base, faces, neighbors, rng)``: a sphere in front of a tilted square
+    (inner occlusion edges and outlines, image borders) at 48², flat-coloured per triangle."""
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     square = np.array(
         [[-0.3, -0.3, -0.1], [0.3, -0.25, -0.12], [0.28, 0.3, -0.1], [-0.3, 0.3, -0.1]]
@@ -146,11 +150,16 @@ def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian()
         image = color[jnp.where(fragments.mask, fragments.triangle_id, faces_np.shape[0])]
         return image, fragments, pos_h
 
+    return shaded, base, faces, neighbors, rng
+
+
+def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian():
+    shaded, base, faces, neighbors, rng = _occlusion_scene()
     pixels = jnp.arange(48 * 48, dtype=jnp.int32)[::7]  # includes border pixels
 
     def dense(v):
         image, fragments, pos_h = shaded(v)
-        return antialias(image, fragments, pos_h, faces, neighbors).reshape(-1, 2)[pixels]
+        return antialias_dense(image, fragments, pos_h, faces, neighbors).reshape(-1, 2)[pixels]
 
     def sparse(v):
         image, fragments, pos_h = shaded(v)
@@ -159,8 +168,36 @@ def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian()
     values_dense, values_sparse = jax.jit(dense)(base), jax.jit(sparse)(base)
     assert float(jnp.abs(values_dense - shaded(base)[0].reshape(-1, 2)[pixels]).max()) > 0.05
     np.testing.assert_allclose(np.asarray(values_sparse), np.asarray(values_dense), atol=1e-6)
-    direction = jnp.asarray(rng.normal(0, 1e-3, verts.shape), jnp.float32)
+    direction = jnp.asarray(rng.normal(0, 1e-3, base.shape), jnp.float32)
     jvp_dense = jax.jit(lambda v: jax.jvp(dense, (v,), (direction,))[1])(base)
     jvp_sparse = jax.jit(lambda v: jax.jvp(sparse, (v,), (direction,))[1])(base)
     assert float(jnp.abs(jvp_dense).max()) > 1e-3
     np.testing.assert_allclose(np.asarray(jvp_sparse), np.asarray(jvp_dense), atol=1e-5)
+
+
+@pytest.mark.parametrize("max_pixels", [None, 16])
+def test_antialias_blends_listed_candidates_like_the_dense_pass(max_pixels):
+    """The default path lists the pixels that may blend; a budget too small for them (16
+    here) falls back to the dense pass. Both must equal it in values and gradients."""
+    shaded, base, faces, neighbors, rng = _occlusion_scene()
+    weights = jnp.asarray(rng.normal(0, 1, (48, 48, 2)), jnp.float32)
+
+    def loss(v, blend):
+        image, fragments, pos_h = shaded(v)
+        return jnp.sum(weights * blend(image, fragments, pos_h, faces, neighbors))
+
+    listed = functools.partial(antialias, max_pixels=max_pixels)
+    image, fragments, pos_h = shaded(base)
+    out = jax.jit(listed)(image, fragments, pos_h, faces, neighbors)
+    reference = antialias_dense(image, fragments, pos_h, faces, neighbors)
+    # The sphere's outline lies over the square, so only its few true silhouette edges
+    # blend; the candidates (pixels next to a silhouette triangle) are far more.
+    assert int(jnp.sum(jnp.any(reference != image, axis=-1))) >= 5
+    candidates = _blend_candidates(fragments.triangle_id, pos_h, faces, neighbors)
+    assert int(jnp.sum(candidates)) > 16  # so the 16-pixel budget takes the dense fallback
+    np.testing.assert_allclose(np.asarray(out), np.asarray(reference), atol=1e-5)
+    grad, grad_reference = (
+        jax.jit(jax.grad(loss), static_argnums=1)(base, b) for b in (listed, antialias_dense)
+    )
+    assert float(jnp.abs(grad_reference).max()) > 1e-2
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(grad_reference), rtol=1e-4, atol=1e-4)
