@@ -126,11 +126,83 @@ class CoarseConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PhotometricConfig:
+    """The photometric stage: albedo, specular, sun and sky (and displacement) from colour.
+
+    The geometry is the coarse fit's; the image model is evaluated at a fixed random set of
+    skin pixels per frame (``samples_per_frame``), where every block but the sun direction
+    and the displacement is linear and is solved in closed form (see sunstage.photometric).
+    """
+
+    samples_per_frame: int = 4096
+    texture_size: int = 256
+    seed: int = 0
+    # Sun direction: a search over this many directions (unshadowed, on a subsample), then
+    # Gauss-Newton steps with shadows, alternating with the linear blocks.
+    sun_candidates: int = 384
+    search_samples_per_frame: int = 256
+    # Coarse to fine in texture resolution: texture_levels sizes, halving up to
+    # texture_size, each with up to `alternations` rounds of the blocks; the sun direction
+    # takes `sun_steps` Gauss-Newton steps per round on the first `sun_levels` levels.
+    texture_levels: int = 3
+    alternations: int = 4
+    rtol: float = 1e-3  # relative cost change that ends a level
+    sun_steps: int = 2
+    sun_levels: int = 1
+    sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
+    exposure: bool = True  # a gain per frame
+    # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
+    specular: Literal["global", "region"] = "region"
+    shininess_grid: tuple[float, ...] = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
+    # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun.
+    shadows: Literal["soft", "hard", "off"] = "soft"
+    shadow_resolution: int = 256
+    shadow_sharpness: float = 5000.0  # 1/m, the soft comparison's k
+    shadow_bias: float = 0.01
+    # Robust photometric term (linear RGB): Cauchy weights with this scale (IRLS).
+    robust_scale: float = 0.05
+    # Albedo: each texel's least-squares value pulled toward its neighbourhood mean with this
+    # weight (in units of one sample with unit shading); also fills unobserved texels.
+    albedo_smoothness: float = 0.5
+    # Displacement along the normal (metres), fitted through the shading normals by Adam.
+    displacement: bool = True
+    displacement_steps: int = 300
+    displacement_learning_rate: float = 2e-5
+    displacement_smoothness: float = 1e3
+    displacement_magnitude: float = 1e2
+    # Frames held out (every k-th) to score the fit; 0 uses every frame for fitting.
+    holdout_every: int = 10
+
+    def __post_init__(self):
+        if self.samples_per_frame < 64 or self.search_samples_per_frame < 16:
+            raise ConfigError("photometric.samples_per_frame must be >= 64 (search >= 16)")
+        if self.texture_size not in (16, 32, 64, 128, 256, 512, 1024, 2048):
+            raise ConfigError("photometric.texture_size must be a power of two, 16..2048")
+        if self.texture_levels < 1 or self.sun_levels < 0:
+            raise ConfigError("photometric.texture_levels must be >= 1 and sun_levels >= 0")
+        if self.sun_candidates < 8 or self.alternations < 1 or self.sun_steps < 0:
+            raise ConfigError(
+                "photometric.sun_candidates must be >= 8, alternations >= 1, sun_steps >= 0"
+            )
+        if not self.shininess_grid or min(self.shininess_grid) <= 0:
+            raise ConfigError("photometric.shininess_grid must list positive exponents")
+        if self.shadow_resolution < 32 or self.shadow_sharpness <= 0:
+            raise ConfigError("photometric.shadow_resolution >= 32, shadow_sharpness > 0")
+        if self.robust_scale <= 0 or self.albedo_smoothness < 0:
+            raise ConfigError("photometric.robust_scale > 0 and albedo_smoothness >= 0")
+        if self.displacement_steps < 0 or self.displacement_learning_rate <= 0:
+            raise ConfigError("photometric.displacement_steps >= 0, learning rate > 0")
+        if self.holdout_every < 0 or self.holdout_every == 1:
+            raise ConfigError("photometric.holdout_every must be 0 (none) or >= 2")
+
+
+@dataclasses.dataclass(frozen=True)
 class FitConfig:
     """Everything a fit reads; one table per stage."""
 
     name: str = "default"
     coarse: CoarseConfig = CoarseConfig()
+    photometric: PhotometricConfig = PhotometricConfig()
 
 
 def _convert(kind, value, where: str):

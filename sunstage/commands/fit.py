@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-STAGES = ("coarse",)
+STAGES = ("coarse", "photometric", "all")
+PREVIEW_FRAMES = 6
 SHEET_FRAMES = 12
 
 
@@ -25,8 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--config", default="default", help="a fit_configs name or a TOML file (default: default)"
     )
     parser.add_argument(
-        "--stage", choices=STAGES, default="coarse",
-        help="run this stage (the photometric stage is not built yet)",
+        "--stage", choices=STAGES, default="all",
+        help="run one stage (photometric reuses OUT/coarse) or all (default)",
     )  # fmt: skip
     parser.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
     parser.set_defaults(func=run)
@@ -45,7 +46,144 @@ def run(args: argparse.Namespace) -> int:
     model = load_builtin()
     out = Path(args.out)
     save_config(config, out / "config.toml")
-    return _coarse(capture, config.coarse, model, out / "coarse", args.restart, console)
+    coarse_params = out / "coarse" / "params.npz"
+    if args.stage == "coarse" or (
+        args.stage == "all" and (args.restart or not coarse_params.exists())
+    ):
+        status = _coarse(capture, config.coarse, model, out / "coarse", args.restart, console)
+        if status or args.stage == "coarse":
+            return status
+    elif args.stage == "all":
+        console.print(f"coarse: reusing {coarse_params} (--restart refits)")
+    if not coarse_params.exists():
+        from sunstage.errors import SunstageError
+
+        raise SunstageError(
+            f"no coarse fit at {coarse_params}: run with --stage coarse (or all) first"
+        )
+    return _photometric(capture, config, model, out, args.restart, console)
+
+
+def _photometric(capture, config, model, out: Path, restart: bool, console) -> int:
+    import time
+
+    from rich.progress import Progress, SpinnerColumn, TimeElapsedColumn
+
+    from sunstage.coarse import load_coarse_params
+    from sunstage.config import to_toml
+    from sunstage.photometric import fit_inputs, photometric_fit
+    from sunstage.scene_io import save_scene
+
+    start = time.perf_counter()
+    params, _ = load_coarse_params(out / "coarse" / "params.npz")
+    checkpoint = out / "photometric_checkpoint.npz"
+    if restart:
+        checkpoint.unlink(missing_ok=True)
+    with Progress(
+        SpinnerColumn(), "{task.description}", TimeElapsedColumn(), console=console,
+        transient=True,
+    ) as bar:  # fmt: skip
+        task = bar.add_task("photometric: gathering skin samples", total=None)
+        inputs, frames = fit_inputs(model, capture, params, config.photometric)
+        prepared = time.perf_counter() - start
+
+        def progress(name, step, cost):
+            if step is None:
+                console.print(f"photometric: {name}")
+            else:
+                bar.update(task, description=f"photometric: {name}, round {step}, cost {cost:.1f}")
+
+        try:
+            fit = photometric_fit(inputs, np.asarray(model.faces), config.photometric,
+                                  progress=progress, checkpoint=checkpoint)  # fmt: skip
+        except KeyboardInterrupt:
+            console.print(f"interrupted; run the same command again to resume from {checkpoint}")
+            raise
+    timings = {"samples": round(prepared, 3), **fit.timings}
+    coarse_metrics = out / "coarse" / "metrics.json"
+    if coarse_metrics.exists():
+        import json
+
+        coarse_seconds = json.loads(coarse_metrics.read_text()).get("seconds")
+        if coarse_seconds is not None:
+            timings["coarse"] = coarse_seconds
+    timings["photometric_total"] = round(time.perf_counter() - start, 3)
+    timings["total"] = round(timings["photometric_total"] + timings.get("coarse", 0.0), 3)
+    fit = type(fit)(fit.lighting, fit.reflectance, fit.exposure, fit.regions, fit.diagnostics,
+                    timings, fit.history)  # fmt: skip
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from sunstage.params import FrameParams
+    from sunstage.photometric import posed_vertices
+
+    neutral = eqx.tree_at(lambda p: p.frames, params, FrameParams(
+        jnp.zeros((1, 3)), jnp.zeros((1, 3)), jnp.zeros((1, model.n_expression))))  # fmt: skip
+    neutral_verts = posed_vertices(model, neutral)[0]
+    from sunstage.coarse import with_focal
+
+    cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
+    save_scene(out, fit, model, neutral_verts, config_toml=to_toml(config), frames=frames,
+               coarse_params=params, cameras=cameras)  # fmt: skip
+    _previews(model, fit, inputs, frames, cameras, out / "previews.png")
+    _report(fit, out / "report.md")
+    checkpoint.unlink(missing_ok=True)
+    diagnostics = fit.diagnostics
+    for flag in diagnostics["flags"]:
+        console.print(f"[yellow]flag:[/yellow] {flag}")
+    console.print(
+        f"photometric fit: sun {_rounded(fit.lighting.sun_direction, 3)} "
+        f"(± {diagnostics['sun_direction_std_deg']:.2f}°), skin samples PSNR "
+        f"{diagnostics.get('train_sample_psnr', float('nan')):.1f} dB train / "
+        f"{diagnostics.get('heldout_sample_psnr', float('nan')):.1f} held out; "
+        f"{timings['photometric_total']:.0f} s -> {out / 'fit.json'}"
+    )
+    return 0
+
+
+def _previews(model, fit, inputs, frames, cameras, path: Path) -> None:
+    """Write observed | re-rendered pairs for a few evenly spread frames."""
+    from sunstage.capture import linear_to_srgb
+    from sunstage.contact_sheet import write_sheet
+    from sunstage.render_fit import FitRenderer
+
+    renderer = FitRenderer(model, fit.reflectance, fit.regions, cameras[0].width,
+                           cameras[0].height)  # fmt: skip
+    rows = np.unique(np.linspace(0, len(frames) - 1, min(PREVIEW_FRAMES, len(frames))).round())
+    tiles, labels = [], []
+    for row in rows.astype(int):
+        image = renderer.lit(
+            cameras[row], inputs.verts[row], fit.lighting, float(fit.exposure[row])
+        )
+        observed = linear_to_srgb(np.clip(frames[row].image(), 0, None))
+        tiles += [observed, linear_to_srgb(np.clip(image, 0, None))]
+        labels += [f"frame {frames[row].index}", "fit"]
+    write_sheet(path, tiles, columns=4, labels=labels)
+
+
+def _report(fit, path: Path) -> None:
+    """Write a short Markdown report of the photometric fit."""
+    from sunstage.io import write_text
+
+    d = fit.diagnostics
+    lines = [
+        "# Photometric fit",
+        "",
+        f"- Flags: {', '.join(d['flags']) or 'none'}",
+        f"- Sun direction (world, toward the sun): {_rounded(fit.lighting.sun_direction, 4)}"
+        f" ± {d['sun_direction_std_deg']:.2f}° (1σ, Gauss-Newton)",
+        f"- Sun RGB irradiance: {_rounded(fit.lighting.sun_rgb, 3)}; "
+        f"sun-to-sky ratio {d['sun_to_sky_ratio']:.2f}",
+        f"- Skin-sample PSNR (sRGB): {d.get('train_sample_psnr')} dB training frames, "
+        f"{d.get('heldout_sample_psnr')} dB held-out frames",
+        f"- Texels observed: {d['texels_observed_fraction']:.1%} of the map; never sunlit: "
+        f"{d['texels_never_lit_fraction']:.1%} of those",
+        f"- Timings (s): {', '.join(f'{k} {v:.1f}' for k, v in fit.timings.items())}",
+        "",
+        "![observed | fit](previews.png)",
+        "",
+    ]
+    write_text(path, "\n".join(lines))
 
 
 def _coarse(capture, config, model, out: Path, restart: bool, console) -> int:
@@ -126,3 +264,7 @@ def _contact_sheet(model, fit, observations, masks, frames, path: Path) -> None:
         label = f"{frames[row].index}: " + (f"{rmse:.1f} px" if valid else "no landmarks")
         labels.append(label + (f", IoU {iou:.3f}" if np.isfinite(iou) else ""))
     write_sheet(path, tiles, columns=min(4, len(tiles)), labels=labels)
+
+
+def _rounded(values, digits: int) -> list[float]:
+    return [round(float(v), digits) for v in np.asarray(values)]

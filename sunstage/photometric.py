@@ -1,0 +1,1062 @@
+"""Photometric fit: albedo, Blinn-Phong specular, sun and sky (and displacement) from colour.
+
+The geometry is the coarse fit's. The image model is evaluated at a fixed random set of
+skin pixels per frame (the *samples*), where everything the renderer needs per pixel (UV,
+normal, tangent frame, view direction, world point) is computed once:
+
+    I = e_f [ V(l) (rho cos_l / pi + k_s (s + 2) / (2 pi) cos_h^s cos_l) E + rho / pi Irr_sky(n) ]
+
+with ``e_f`` a per-frame exposure, ``V`` the sun's soft shadow (a shadow map per frame), ``E``
+the sun's RGB irradiance, ``rho`` the UV albedo and ``Irr_sky`` the SH9 irradiance of the sky
+radiance ``L``. Every block but the sun direction and the displacement is linear once the
+others are fixed, so the fit alternates closed-form solves (robustly weighted least squares):
+
+- albedo per texel given the shading (a ratio of splatted sums, pulled toward its
+  neighbourhood so that unseen texels are filled);
+- sun RGB and sky SH jointly given albedo and shadows (10 unknowns per channel);
+- ``k_s`` per region for each shininess on a grid, the best kept;
+- one exposure per frame;
+
+and Gauss-Newton steps for the sun direction (2 unknowns, shadows held for the step). The
+direction starts from a search over a few hundred directions on a subsample, without
+shadows. Displacement, last, is fitted by Adam through the shading normals.
+
+Where the paper ran Adam on everything for 4,000 epochs, each block here is exact for its
+subproblem, so a handful of alternations converge.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, Int
+
+from renderer.geometry import (
+    displaced_normals,
+    displacement_gradient,
+    safe_normalize,
+    uv_tangents,
+    vertex_normals,
+)
+from renderer.interpolate import sample_texture
+from renderer.rasterize import rasterize
+from renderer.shading import _SH_BAND, blinn_phong, sh9_basis, sh9_irradiance
+from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
+from sunstage.capture import MASK_SKIN, triangle_mask_values
+from sunstage.coarse import _flat_frames, _posed_vertices, with_focal
+from sunstage.config import PhotometricConfig
+from sunstage.errors import SunstageError
+from sunstage.params import CoarseParams
+
+# Specular regions, in priority order (a triangle takes the first region it belongs to);
+# the rest of the skin is the last, "skin".
+SPECULAR_REGIONS = ("lips", "nose", "forehead", "cheeks", "chin", "eyelids", "ears", "neck")
+FLAGS = ("OVERCAST", "TINTED_LIGHT", "LOW_COVERAGE", "NOT_CONVERGED")
+
+
+class PhotometricError(SunstageError):
+    """The photometric fit cannot run on these inputs (no skin seen, NaN in the fit)."""
+
+
+class Samples(eqx.Module):
+    """The fixed skin pixels the photometric fit evaluates, frame-major ``(N, M, ...)``.
+
+    ``weight`` is 1 for a real sample and 0 for padding (frames with fewer skin pixels).
+    Directions and points are in the world frame; ``dp_du``/``dp_dv`` are the surface's UV
+    tangents (metres per unit UV) for displacement-mapped normals.
+    """
+
+    color: Float[Array, "N M 3"]
+    uv: Float[Array, "N M 2"]
+    normal: Float[Array, "N M 3"]
+    dp_du: Float[Array, "N M 3"]
+    dp_dv: Float[Array, "N M 3"]
+    view: Float[Array, "N M 3"]
+    points: Float[Array, "N M 3"]
+    region: Int[Array, "N M"]
+    weight: Float[Array, "N M"]
+
+
+class Lighting(eqx.Module):
+    """The recovered light: sun direction (world, toward the sun), sun RGB irradiance and
+    the sky's SH9 radiance coefficients ``(9, 3)`` (world frame)."""
+
+    sun_direction: Float[Array, " 3"]
+    sun_rgb: Float[Array, " 3"]
+    sky_sh: Float[Array, "9 3"]
+
+
+class Reflectance(eqx.Module):
+    """UV albedo ``(T, T, 3)`` (linear), per-region ``k_s`` and shininess ``(R,)``, and a UV
+    displacement map ``(T, T)`` in metres along the normal (row 0 at v = 1)."""
+
+    albedo: Float[Array, "T T 3"]
+    k_s: Float[Array, " R"]
+    shininess: Float[Array, " R"]
+    displacement: Float[Array, "T T"]
+
+
+class SceneFit(eqx.Module):
+    """The photometric stage's result (NumPy-convertible arrays plus plain-Python stats)."""
+
+    lighting: Lighting
+    reflectance: Reflectance
+    exposure: Float[Array, " N"]
+    regions: tuple[str, ...] = eqx.field(static=True)
+    diagnostics: dict = eqx.field(static=True)
+    timings: dict = eqx.field(static=True)
+    history: tuple = eqx.field(static=True)
+
+
+@dataclass(frozen=True)
+class FitInputs:
+    """What the photometric fit needs besides its config: posed geometry and the samples."""
+
+    verts: np.ndarray  # (N, V, 3) world vertices per frame
+    samples: Samples
+    search: Samples  # a subsample for the sun-direction search
+    train: np.ndarray  # (N,) bool: frames the solves use (the rest are held out)
+    texture_size: int
+    regions: tuple[str, ...]
+
+
+# ---------------------------------------------------------------------------------------
+# Samples
+
+
+def triangle_regions(model) -> np.ndarray:
+    """Return ``(F,)`` int: each triangle's specular region index into ``regions(model)``."""
+    names = regions(model)
+    index = np.full(model.faces.shape[0], len(names) - 1, np.int32)
+    for r in range(len(names) - 2, -1, -1):
+        index[np.asarray(model.region(names[r]))] = r
+    return index
+
+
+def regions(model) -> tuple[str, ...]:
+    """Return the specular regions this model has, with "skin" (the rest) last."""
+    return tuple(r for r in SPECULAR_REGIONS if r in model.region_names) + ("skin",)
+
+
+def posed_vertices(model, params: CoarseParams) -> np.ndarray:
+    """Return ``(N, V, 3)`` world vertices of every frame of a coarse fit."""
+    face = params.face
+    frames = _flat_frames(params.frames)
+    return np.asarray(jax.jit(jax.vmap(lambda f: _posed_vertices(model, face, f)))(frames))
+
+
+@eqx.filter_jit
+def _raster_one(verts, faces, camera, max_tiles: int):
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(
+        pos_h, depth, faces, camera.resolution, max_tiles=max_tiles, cull_backfaces=True
+    )
+    return fragments.triangle_id, fragments.barycentrics, fragments.overflow
+
+
+@eqx.filter_jit
+def _attributes(verts, model_faces, uv_faces, uvs, tri, bary, camera_center):
+    """Return one frame's per-sample attributes at triangles ``tri`` (M,), barycentrics (M, 3)."""
+    normals = vertex_normals(verts, model_faces)
+    dp_du, dp_dv = uv_tangents(verts, model_faces, uvs, uv_faces)
+
+    def at(values, faces):
+        corners = values[faces[tri]]  # (M, 3, C)
+        return jnp.einsum("mk,mkc->mc", bary, corners)
+
+    points = at(verts, model_faces)
+    return {
+        "uv": at(uvs, uv_faces),
+        "normal": safe_normalize(at(normals, model_faces)),
+        "dp_du": at(dp_du, uv_faces),
+        "dp_dv": at(dp_dv, uv_faces),
+        "points": points,
+        "view": safe_normalize(camera_center[None] - points),
+    }
+
+
+def gather_samples(
+    model, verts: np.ndarray, cameras: list, images: list, masks: list, count: int, seed: int
+) -> Samples:
+    """Return the ``Samples`` of every frame: up to ``count`` random skin pixels each.
+
+    A pixel is a sample when the capture's mask says skin (255; all covered pixels when a
+    frame has no mask) and the fitted head shows a skin triangle there, so that pixels
+    the coarse fit misplaces (hairline, jaw outline) do not teach the albedo the background.
+    """
+    faces = jnp.asarray(model.faces)
+    skin_triangle = triangle_mask_values(model) == MASK_SKIN
+    region_of = triangle_regions(model)
+    rng = np.random.default_rng(seed)
+    fields = {k: [] for k in ("color", "uv", "normal", "dp_du", "dp_dv", "view", "points")}
+    region, weight = [], []
+    from renderer.rasterize import tile_count
+
+    budget = 0
+    for i, camera in enumerate(cameras):
+        need = int(tile_count(camera.project(jnp.asarray(verts[i]))[0], faces, camera.resolution))
+        budget = max(budget, int(need * 1.2) + 256)
+    for i, camera in enumerate(cameras):
+        tri_id, bary, overflow = _raster_one(jnp.asarray(verts[i]), faces, camera, budget)
+        if bool(overflow):
+            raise PhotometricError(f"frame {i}: rasterizer tile budget overflow (a bug)")
+        tri_id, bary = np.asarray(tri_id), np.asarray(bary)
+        ok = tri_id >= 0
+        ok &= skin_triangle[np.maximum(tri_id, 0)]
+        if masks[i] is not None:
+            ok &= masks[i] == MASK_SKIN
+        rows, cols = np.nonzero(ok)
+        chosen = rng.permutation(rows.size)[:count]
+        rows, cols = rows[chosen], cols[chosen]
+        n = rows.size
+        pad = count - n
+        tri = np.pad(tri_id[rows, cols], (0, pad))
+        bar = np.pad(bary[rows, cols], ((0, pad), (0, 0)), constant_values=1.0 / 3.0)
+        attrs = _attributes(
+            jnp.asarray(verts[i]), faces, jnp.asarray(model.uv_faces), jnp.asarray(model.uvs),
+            jnp.asarray(tri), jnp.asarray(bar, jnp.float32), camera.center,
+        )  # fmt: skip
+        for key, value in attrs.items():
+            fields[key].append(np.asarray(value))
+        fields["color"].append(np.pad(images[i][rows, cols], ((0, pad), (0, 0))))
+        region.append(region_of[tri])
+        weight.append(np.r_[np.ones(n), np.zeros(pad)])
+    stacked = {k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()}
+    return Samples(
+        **stacked,
+        region=jnp.asarray(np.stack(region), jnp.int32),
+        weight=jnp.asarray(np.stack(weight), jnp.float32),
+    )
+
+
+def subsample(samples: Samples, count: int) -> Samples:
+    """Return the first ``count`` samples of every frame (they are in random order)."""
+    return jax.tree.map(lambda a: a[:, :count], samples)
+
+
+# ---------------------------------------------------------------------------------------
+# The image model
+
+
+def shading_normals(samples: Samples, displacement: Float[Array, "T T"]) -> Float[Array, "N M 3"]:
+    """Return the samples' normals with the displacement map applied (base where it is 0)."""
+    gradient = sample_texture(displacement_gradient(displacement), samples.uv)
+    return displaced_normals(samples.normal, samples.dp_du, samples.dp_dv, gradient)
+
+
+def _sun_terms(samples, normal, light_dir, shininess_px):
+    """Return ``(cos_l (N, M), lobe (N, M))``: the sun's cosine and the normalised specular
+    lobe per unit ``k_s``, ``(s + 2) / (2 pi) cos_h^s cos_l``."""
+    ones = jnp.ones(normal.shape, normal.dtype)
+    diffuse, specular = blinn_phong(
+        ones * math.pi, jnp.ones_like(shininess_px), shininess_px, normal, samples.view,
+        jnp.broadcast_to(light_dir, normal.shape), ones,
+    )  # fmt: skip
+    return diffuse[..., 0], specular[..., 0]
+
+
+def render_samples(samples, normal, albedo_px, lighting: Lighting, k_s_px, shininess_px,
+                   visibility, exposure):  # fmt: skip
+    """Return the model's linear RGB ``(N, M, 3)`` at the samples."""
+    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
+    sun = visibility[..., None] * (albedo_px / math.pi * cos_l[..., None]
+                                   + (k_s_px * lobe)[..., None]) * lighting.sun_rgb  # fmt: skip
+    sky = albedo_px / math.pi * sh9_irradiance(lighting.sky_sh, normal)
+    return exposure[:, None, None] * (sun + sky)
+
+
+def _robust_weights(residual, weight, scale):
+    """Cauchy IRLS weights per sample (summed over RGB), times the sample weights."""
+    r2 = jnp.sum(residual * residual, axis=-1) / (scale * scale)
+    return weight / (1.0 + r2)
+
+
+# ---------------------------------------------------------------------------------------
+# Closed-form blocks
+
+
+def _splat(uv, values, weights, size):
+    """Return ``(size, size, C)`` bilinear splats of ``values (..., C)`` times ``weights``."""
+    x = uv[..., 0] * size - 0.5
+    y = (1.0 - uv[..., 1]) * size - 0.5
+    x0, y0 = jnp.floor(x), jnp.floor(y)
+    fx, fy = x - x0, y - y0
+    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    out = jnp.zeros((size * size, values.shape[-1]), values.dtype)
+    flat_values = values.reshape(-1, values.shape[-1])
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):  # fmt: skip
+        col = jnp.clip(x0 + dx, 0, size - 1)
+        row = jnp.clip(y0 + dy, 0, size - 1)
+        index = (row * size + col).reshape(-1)
+        out = out.at[index].add(flat_values * (w * weights).reshape(-1, 1))
+    return out.reshape(size, size, -1)
+
+
+def _box3(x):
+    """Return the 3x3 box sum of ``x`` over its first two axes (zero outside)."""
+    window = (3, 3) + (1,) * (x.ndim - 2)
+    return jax.lax.reduce_window(x, 0.0, jax.lax.add, window, (1,) * x.ndim, "SAME")
+
+
+def _neighbourhood_mean(image):
+    """Return each texel's 3x3 neighbourhood mean (fewer neighbours at the borders)."""
+    count = _box3(jnp.ones(image.shape[:2], image.dtype))
+    return _box3(image) / count[..., None]
+
+
+def _fill(image, known):
+    """Return ``image`` with texels where ``known`` is False filled by push-pull: known
+    values are averaged down a pyramid, and each unknown texel takes the value of the
+    finest level that has data around it. ``image`` must be square with a power-of-two side."""
+    weight = known.astype(image.dtype)
+    levels = []
+    total, count = image * weight[..., None], weight
+    while total.shape[0] > 1:
+        levels.append((total, count))
+        half = total.shape[0] // 2
+        total = total.reshape(half, 2, half, 2, -1).sum(axis=(1, 3))
+        count = count.reshape(half, 2, half, 2).sum(axis=(1, 3))
+    filled = total / jnp.maximum(count, 1e-12)[..., None]
+    for total, count in reversed(levels):
+        coarse = jnp.repeat(jnp.repeat(filled, 2, axis=0), 2, axis=1)
+        filled = jnp.where(count[..., None] > 0, total / jnp.maximum(count, 1e-12)[..., None],
+                           coarse)  # fmt: skip
+    return jnp.where(known[..., None], image, filled)
+
+
+@eqx.filter_jit
+def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, exposure,
+                 robust, previous, config: PhotometricConfig):  # fmt: skip
+    """Return the UV albedo that best explains the samples with everything else fixed.
+
+    Per texel and channel, ``rho = sum(w f t) / sum(w f^2)`` over the samples splatted to it
+    (``t`` the colour minus the specular, over exposure; ``f`` the diffuse shading over pi),
+    regularised toward the previous albedo's neighbourhood mean.
+    """
+    size = previous.shape[0]
+    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
+    sun = visibility[..., None] * lighting.sun_rgb
+    factor = (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal)) / math.pi
+    target = samples.color / exposure[:, None, None] - sun * (k_s_px * lobe)[..., None]
+    scale2 = exposure[:, None] ** 2  # residuals are in image units
+    w = robust * scale2
+    numerator = _splat(samples.uv, factor * target, w, size)
+    denominator = _splat(samples.uv, factor * factor, w, size)
+    observed = jnp.sum(_splat(samples.uv, jnp.ones_like(w)[..., None], samples.weight, size), -1)
+    prior = _neighbourhood_mean(previous)
+    lam = config.albedo_smoothness
+    albedo = (numerator + lam * prior) / (denominator + lam)
+    albedo = jnp.clip(albedo, 0.0, 1.0)
+    return _fill(albedo, observed > 0.5), observed
+
+
+@eqx.filter_jit
+def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, exposure,
+                light_dir, robust, sun_colour: bool):  # fmt: skip
+    """Return ``(sun_rgb (3,), sky_sh (9, 3))`` by weighted least squares, all else fixed."""
+    cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px)
+    sun_col = visibility[..., None] * (
+        albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
+    )  # (N, M, 3)
+    band = jnp.asarray(_SH_BAND, normal.dtype)
+    basis = sh9_basis(normal) * band  # (N, M, 9)
+    sky_cols = albedo_px[..., None, :] / math.pi * basis[..., :, None]  # (N, M, 9, 3)
+    e = exposure[:, None, None]
+    # Per channel c: columns [e sun_col_c, e sky_cols_kc], unknowns [E_c, L_kc].
+    cols = jnp.concatenate([(e * sun_col)[..., None, :], e[..., None] * sky_cols], axis=-2)
+    a = cols.reshape(-1, 10, 3)
+    weighted = a * robust.reshape(-1, 1, 1)
+    gram = jnp.einsum("pic,pjc->cij", weighted, a)  # (3, 10, 10)
+    rhs = jnp.einsum("pic,pc->ci", weighted, samples.color.reshape(-1, 3))
+    # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
+    scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
+    ridge = jnp.diag(jnp.asarray([0.0] + [1e-4] * 9, normal.dtype)) * scale
+    if sun_colour:
+        x = jnp.linalg.solve(gram + ridge, rhs[..., None])[..., 0]  # (3, 10)
+        return x[:, 0], x[:, 1:].T
+    # One grey sun: unknowns [E, L (9 x 3)], the channels coupled through E.
+    big = jnp.zeros((28, 28), normal.dtype)
+    big_rhs = jnp.zeros(28, normal.dtype)
+    big = big.at[0, 0].set(jnp.sum(gram[:, 0, 0]))
+    big_rhs = big_rhs.at[0].set(jnp.sum(rhs[:, 0]))
+    for c in range(3):
+        sl = slice(1 + 9 * c, 10 + 9 * c)
+        big = big.at[0, sl].set(gram[c, 0, 1:]).at[sl, 0].set(gram[c, 1:, 0])
+        big = big.at[sl, sl].set(gram[c, 1:, 1:] + ridge[c, 1:, 1:])
+        big_rhs = big_rhs.at[sl].set(rhs[c, 1:])
+    x = jnp.linalg.solve(big, big_rhs)
+    return jnp.full(3, x[0]), x[1:].reshape(3, 9).T
+
+
+@eqx.filter_jit
+def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
+                   n_regions: int, grid, per_region: bool):  # fmt: skip
+    """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
+    ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost."""
+    cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
+    sun = visibility[..., None] * lighting.sun_rgb
+    diffuse = (
+        albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
+    )
+    residual = samples.color - exposure[:, None, None] * diffuse
+    region = samples.region if per_region else jnp.zeros_like(samples.region)
+    groups = n_regions if per_region else 1
+    best_cost = jnp.full(groups, jnp.inf)
+    best_k = jnp.zeros(groups)
+    best_s = jnp.full(groups, grid[0])
+    for s in grid:
+        _, lobe = _sun_terms(samples, normal, lighting.sun_direction, jnp.full(normal.shape[:2], s))
+        basis = exposure[:, None, None] * sun * lobe[..., None]  # (N, M, 3)
+        num = jax.ops.segment_sum(
+            (robust[..., None] * basis * residual).sum(-1).reshape(-1), region.reshape(-1), groups
+        )
+        den = jax.ops.segment_sum(
+            (robust[..., None] * basis * basis).sum(-1).reshape(-1), region.reshape(-1), groups
+        )
+        k = jnp.maximum(num / jnp.maximum(den, 1e-12), 0.0)
+        # Cost change from adding k * basis: k^2 den - 2 k num (the rest is common).
+        cost = k * k * den - 2.0 * k * num
+        better = cost < best_cost
+        best_cost = jnp.where(better, cost, best_cost)
+        best_k = jnp.where(better, k, best_k)
+        best_s = jnp.where(better, s, best_s)
+    if not per_region:
+        best_k = jnp.full(n_regions, best_k[0])
+        best_s = jnp.full(n_regions, best_s[0])
+    return best_k, best_s
+
+
+@eqx.filter_jit
+def solve_exposure(samples, model_unit, robust, train):
+    """Return per-frame gains ``(N,)`` (least squares), normalised to a geometric mean of 1
+    over the training frames (the overall scale belongs to the light)."""
+    w = robust[..., None]
+    num = jnp.sum(w * samples.color * model_unit, axis=(1, 2))
+    den = jnp.sum(w * model_unit * model_unit, axis=(1, 2))
+    gain = jnp.where(den > 0, num / jnp.maximum(den, 1e-12), 1.0)
+    gain = jnp.clip(gain, 0.2, 5.0)
+    log_mean = jnp.sum(jnp.where(train, jnp.log(gain), 0.0)) / jnp.maximum(jnp.sum(train), 1)
+    return gain / jnp.exp(log_mean)
+
+
+# ---------------------------------------------------------------------------------------
+# Sun direction
+
+
+def fibonacci_directions(count: int, min_elevation_deg: float = -10.0) -> np.ndarray:
+    """Return ``(count, 3)`` near-uniform unit directions with elevation (from +y) above
+    ``min_elevation_deg``."""
+    lo = math.sin(math.radians(min_elevation_deg))
+    i = np.arange(count) + 0.5
+    y = 1.0 - (1.0 - lo) * i / count
+    r = np.sqrt(np.maximum(0.0, 1.0 - y * y))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), y, r * np.sin(phi)], -1).astype(np.float32)
+
+
+def _tangent_basis(direction):
+    reference = jnp.where(jnp.abs(direction[1]) < 0.9, jnp.array([0.0, 1.0, 0.0]),
+                          jnp.array([1.0, 0.0, 0.0]))  # fmt: skip
+    t1 = safe_normalize(jnp.cross(direction, reference))
+    t2 = jnp.cross(direction, t1)
+    return t1, t2
+
+
+def _moved(direction, step):
+    t1, t2 = _tangent_basis(direction)
+    return safe_normalize(direction + step[0] * t1 + step[1] * t2)
+
+
+@eqx.filter_jit
+def _search_costs(search: Samples, albedo0, candidates, exposure, weight, sun_colour: bool):
+    """Return each candidate direction's cost after two alternations (albedo, light),
+    unshadowed and without specular (the search only has to land in the right basin)."""
+    zeros = jnp.zeros(search.weight.shape)
+    ones = jnp.ones(search.weight.shape)
+    config = PhotometricConfig(albedo_smoothness=0.5)
+
+    def one(direction):
+        albedo = albedo0
+        for _ in range(2):
+            albedo_px = sample_texture(albedo, search.uv)
+            sun_rgb, sky = solve_light(search, search.normal, albedo_px, zeros, ones * 16.0,
+                                       ones, exposure, direction, weight, sun_colour)  # fmt: skip
+            lighting = Lighting(direction, sun_rgb, sky)
+            albedo, _ = solve_albedo(search, search.normal, lighting, zeros, ones * 16.0, ones,
+                                     exposure, weight, albedo, config)  # fmt: skip
+        albedo_px = sample_texture(albedo, search.uv)
+        sun_rgb, sky = solve_light(search, search.normal, albedo_px, zeros, ones * 16.0, ones,
+                                   exposure, direction, weight, sun_colour)  # fmt: skip
+        pred = render_samples(search, search.normal, albedo_px, Lighting(direction, sun_rgb, sky),
+                              zeros, ones * 16.0, ones, exposure)  # fmt: skip
+        r = pred - search.color
+        # A sun below the skin's horizon everywhere explains nothing: negative light too.
+        return jnp.sum(weight[..., None] * r * r) + jnp.where(jnp.min(sun_rgb) < 0, 1e9, 0.0)
+
+    return jax.lax.map(one, candidates)
+
+
+@eqx.filter_jit
+def _direction_step(samples, normal, albedo_px, lighting, k_s_px, shininess_px, visibility,
+                    exposure, robust, damping, sun_colour: bool):  # fmt: skip
+    """Return a damped Gauss-Newton step (2,) for the sun direction and the cost before it.
+
+    Variable projection: the sun RGB and the sky, which trade against the direction most
+    (a sky's first SH band is a broad directional light), are re-solved in closed form
+    inside the residual, so the step accounts for them; albedo and shadows are held.
+    """
+
+    def residual(step):
+        direction = _moved(lighting.sun_direction, step)
+        sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, shininess_px,
+                                   visibility, exposure, direction, robust,
+                                   sun_colour)  # fmt: skip
+        moved = Lighting(direction, sun_rgb, sky)
+        pred = render_samples(samples, normal, albedo_px, moved, k_s_px, shininess_px,
+                              visibility, exposure)  # fmt: skip
+        return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
+
+    zero = jnp.zeros(2)
+    r = residual(zero)
+    jac = jax.jacfwd(residual)(zero)  # (P, 2)
+    jtj = jac.T @ jac
+    jtr = jac.T @ r
+    step = -jnp.linalg.solve(jtj + damping * jnp.diag(jnp.diag(jtj)) + 1e-9 * jnp.eye(2), jtr)
+    return step, jnp.sum(r * r)
+
+
+@eqx.filter_jit
+def _direction_covariance(samples, normal, albedo_px, lighting, k_s_px, shininess_px,
+                          visibility, exposure, robust):  # fmt: skip
+    """Return the 2x2 covariance (radians²) of the sun direction from the Gauss-Newton
+    Hessian of the joint problem (direction, sun RGB, sky SH), with the residual variance."""
+
+    def residual(theta):
+        moved = Lighting(
+            _moved(lighting.sun_direction, theta[:2]),
+            lighting.sun_rgb + theta[2:5],
+            lighting.sky_sh + theta[5:].reshape(9, 3),
+        )
+        pred = render_samples(samples, normal, albedo_px, moved, k_s_px, shininess_px,
+                              visibility, exposure)  # fmt: skip
+        return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
+
+    theta = jnp.zeros(32)
+    r = residual(theta)
+    jac = jax.jacfwd(residual)(theta)
+    dof = jnp.maximum(jnp.sum(samples.weight) * 3 - 32, 1.0)
+    sigma2 = jnp.sum(r * r) / dof
+    cov = sigma2 * jnp.linalg.pinv(jac.T @ jac)
+    return cov[:2, :2]
+
+
+# ---------------------------------------------------------------------------------------
+# Shadows
+
+
+@eqx.filter_jit
+def _visibility(verts, faces, points, light_dir, max_tiles: int, resolution: int,
+                sharpness: float, bias: float, hard: bool):  # fmt: skip
+    """Return ``(N, M)`` sun visibility of every frame's samples (a shadow map per frame)."""
+
+    def one(item):
+        frame_verts, frame_points = item
+        shadow = shadow_map(frame_verts, faces, light_dir, resolution=resolution,
+                            cull_backfaces=True, max_tiles=max_tiles)  # fmt: skip
+        return sun_visibility(frame_points, shadow, sharpness=sharpness, bias=bias,
+                              mode="hard" if hard else "soft")  # fmt: skip
+
+    return jax.lax.map(one, (verts, points))
+
+
+class _Shadows:
+    """Per-frame sun visibility of the samples for a given direction (budget kept)."""
+
+    def __init__(self, verts, faces, points, config: PhotometricConfig):
+        self.verts = jnp.asarray(verts)
+        self.faces = jnp.asarray(faces)
+        self.points = points
+        self.config = config
+        self.budget = 0
+
+    def __call__(self, light_dir) -> Array:
+        if self.config.shadows == "off":
+            return jnp.ones(self.points.shape[:2])
+        need = max(
+            int(shadow_tile_count(self.verts[i], self.faces, light_dir,
+                                  resolution=self.config.shadow_resolution))
+            for i in range(0, self.verts.shape[0], max(1, self.verts.shape[0] // 8))
+        )  # fmt: skip
+        if need > self.budget:
+            self.budget = int(need * 1.2) + 256
+        return _visibility(
+            self.verts, self.faces, self.points, light_dir, self.budget,
+            self.config.shadow_resolution, self.config.shadow_sharpness,
+            self.config.shadow_bias, self.config.shadows == "hard",
+        )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------
+# Displacement
+
+
+@eqx.filter_jit
+def _displacement_steps(displacement, opt_state, samples, albedo_px, lighting, k_s_px,
+                        shininess_px, visibility, exposure, robust, smooth, magnitude,
+                        learning_rate, steps: int):  # fmt: skip
+    optimizer = optax.adam(learning_rate)
+    count = jnp.maximum(jnp.sum(samples.weight), 1.0)
+
+    def loss(d):
+        normal = shading_normals(samples, d)
+        pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, shininess_px,
+                              visibility, exposure)  # fmt: skip
+        r = pred - samples.color
+        data = jnp.sum(robust[..., None] * r * r) / count
+        lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
+        return data + smooth * jnp.mean(lap * lap) + magnitude * jnp.mean(d * d)
+
+    def step(carry, _):
+        d, state = carry
+        value, grad = jax.value_and_grad(loss)(d)
+        updates, state = optimizer.update(grad, state, d)
+        return (optax.apply_updates(d, updates), state), value
+
+    (displacement, opt_state), values = jax.lax.scan(step, (displacement, opt_state), None, steps)
+    return displacement, opt_state, values
+
+
+# ---------------------------------------------------------------------------------------
+# The fit
+
+
+def _px(reflectance: Reflectance, samples: Samples):
+    """Return per-sample ``(albedo (N, M, 3), k_s (N, M), shininess (N, M))``."""
+    return (
+        sample_texture(reflectance.albedo, samples.uv),
+        reflectance.k_s[samples.region],
+        reflectance.shininess[samples.region],
+    )
+
+
+@eqx.filter_jit
+def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exposure, weight,
+                         scale):  # fmt: skip
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure)
+    r = pred - samples.color
+    r2 = jnp.sum(r * r, axis=-1) / (scale * scale)
+    return jnp.sum(weight * jnp.log1p(r2)) * scale * scale, pred
+
+
+@eqx.filter_jit
+def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure, robust, train,
+                   config: PhotometricConfig, n_regions: int):  # fmt: skip
+    """Return ``(reflectance, lighting, exposure, observed)`` after one pass of the closed-form
+    solves: sun RGB and sky, albedo, specular, exposure (each given the others)."""
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
+                               lighting.sun_direction, robust, config.sun_colour)  # fmt: skip
+    lighting = Lighting(lighting.sun_direction, sun_rgb, sky)
+    albedo, observed = solve_albedo(samples, normal, lighting, k_s_px, s_px, visibility,
+                                    exposure, robust, reflectance.albedo, config)  # fmt: skip
+    reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
+    albedo_px, _, _ = _px(reflectance, samples)
+    k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
+                                    robust, n_regions, config.shininess_grid,
+                                    config.specular == "region")  # fmt: skip
+    reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
+    if config.exposure:
+        albedo_px, k_s_px, s_px = _px(reflectance, samples)
+        unit = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
+                              jnp.ones_like(exposure))  # fmt: skip
+        # Held-out frames get their own gain too: it is a per-frame nuisance, which the
+        # other frames cannot predict.
+        everyone = robust + jnp.where(train[:, None], 0.0, samples.weight)
+        exposure = solve_exposure(samples, unit, everyone, train)
+    return reflectance, lighting, exposure, observed
+
+
+def _cost(samples, normal, reflectance, lighting, visibility, exposure, weight, scale):
+    """Return the robust (Cauchy) cost as a float, and the prediction."""
+    cost, pred = _cost_and_prediction(samples, normal, reflectance, lighting, visibility,
+                                      exposure, weight, scale)  # fmt: skip
+    return float(cost), pred
+
+
+def photometric_fit(
+    inputs: FitInputs,
+    faces: np.ndarray,
+    config: PhotometricConfig,
+    *,
+    progress: Callable[[str, int | None, float | None], None] | None = None,
+    checkpoint: Path | None = None,
+) -> SceneFit:
+    """Return the photometric ``SceneFit`` of the samples (see the module docstring).
+
+    With ``checkpoint``, the state after the sun search and after every texture level is
+    saved there (atomically); a later call with the same inputs and config resumes after
+    the last saved level, so an interrupted fit loses at most one level.
+    """
+    start = time.perf_counter()
+    timings: dict[str, float] = {}
+    history: list[dict] = []
+    report = progress or (lambda *a: None)
+    samples, search = inputs.samples, inputs.search
+    size = inputs.texture_size
+    n_regions = len(inputs.regions)
+    train = jnp.asarray(inputs.train)
+    weight = samples.weight * train[:, None]
+    search_weight = search.weight * train[:, None]
+    if float(jnp.sum(weight)) < 100:
+        raise PhotometricError(
+            "fewer than 100 skin pixels to fit: check the masks (255 = skin) and the coarse fit"
+        )
+    n_frames = samples.weight.shape[0]
+    exposure = jnp.ones(n_frames)
+
+    # Albedo start: every texel's mean colour, filled (shading unknown: a flat grey light).
+    mean = _splat(samples.uv, samples.color, weight, size)
+    count = _splat(samples.uv, jnp.ones_like(samples.color[..., :1]), weight, size)
+    albedo0 = _fill(jnp.where(count > 0, mean / jnp.maximum(count, 1e-9), 0.0), count[..., 0] > 0.5)
+    albedo0 = albedo0 / jnp.maximum(jnp.max(albedo0), 1e-6) * 0.5
+
+    saver = _Checkpoint(checkpoint, _fingerprint(inputs, config)) if checkpoint else None
+    resumed = saver.load() if saver else None
+
+    # 1. Sun direction search.
+    tick = time.perf_counter()
+    candidates = jnp.asarray(fibonacci_directions(config.sun_candidates))
+    coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
+    albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
+    if resumed is not None:
+        search_costs = jnp.asarray(resumed["search_costs"])
+    else:
+        search_costs = _search_costs(search, albedo_search, candidates, exposure,
+                                     search_weight, config.sun_colour)  # fmt: skip
+    best = int(jnp.argmin(search_costs))
+    direction = candidates[best]
+    timings["sun_search"] = time.perf_counter() - tick
+    report(f"sun search: best of {config.sun_candidates} directions", None, None)
+
+    # 2. Alternations.
+    tick = time.perf_counter()
+    shadows = _Shadows(inputs.verts, faces, samples.points, config)
+    reflectance = Reflectance(
+        albedo=albedo0,
+        k_s=jnp.zeros(n_regions),
+        shininess=jnp.full(n_regions, 16.0),
+        displacement=jnp.zeros((size, size)),
+    )
+    lighting = Lighting(direction, jnp.ones(3), jnp.zeros((9, 3)))
+    normal = samples.normal
+    robust = weight
+    observed = count[..., 0]
+    damping = 1e-3
+    converged = False
+    previous_cost = math.inf
+    cost = math.inf
+    clock = {"shadows": 0.0, "linear_blocks": 0.0, "sun_steps": 0.0, "displacement": 0.0}
+    use_displacement = config.displacement and config.displacement_steps > 0
+    steps_each = max(1, config.displacement_steps // config.alternations)  # finest level
+    opt_state = optax.adam(config.displacement_learning_rate).init(reflectance.displacement)
+
+    def timed(name, fn, *args):
+        begin = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        clock[name] += time.perf_counter() - begin
+        return out
+
+    visibility = timed("shadows", shadows, lighting.sun_direction)
+    # Coarse to fine in texture resolution: an albedo of a few texels per face region cannot
+    # absorb shading, so the sun direction is refined on the coarse levels only (on the
+    # full-resolution albedo it drifted by degrees as albedo and normals took up the shading
+    # the geometry gets wrong); displacement is fitted on the finest level.
+    levels = [max(16, size >> k) for k in reversed(range(config.texture_levels))]
+    iteration = 0
+    first_level = 0
+    if resumed is not None and "level" in resumed:
+        first_level = int(resumed["level"]) + 1
+        lighting = Lighting(
+            *(jnp.asarray(resumed[k]) for k in ("sun_direction", "sun_rgb", "sky_sh"))
+        )
+        reflectance = Reflectance(
+            *(jnp.asarray(resumed[k]) for k in ("albedo", "k_s", "shininess", "displacement"))
+        )
+        exposure, robust = jnp.asarray(resumed["exposure"]), jnp.asarray(resumed["robust"])
+        observed = jnp.asarray(resumed["observed"])
+        leaves = [jnp.asarray(resumed[f"adam_{i}"]) for i in range(len(jax.tree.leaves(opt_state)))]
+        opt_state = jax.tree.unflatten(jax.tree.structure(opt_state), leaves)
+        if use_displacement:
+            normal = shading_normals(samples, reflectance.displacement)
+        visibility = timed("shadows", shadows, lighting.sun_direction)
+        iteration, converged = int(resumed["iteration"]), bool(resumed["converged"])
+        history = list(json.loads(str(resumed["history"])))
+        report(
+            f"resumed after texture level {levels[first_level - 1]}² from {checkpoint}", None, None
+        )
+    elif saver:
+        saver.save({"search_costs": search_costs})
+    for level, level_size in enumerate(levels):
+        if level < first_level:
+            continue
+        finest = level == len(levels) - 1
+        albedo = jax.image.resize(reflectance.albedo, (level_size, level_size, 3), "linear")
+        reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
+        previous_cost = math.inf
+        converged = False
+        for _ in range(config.alternations):
+            reflectance, lighting, exposure, observed = timed(
+                "linear_blocks", _linear_blocks, samples, normal, reflectance, lighting, visibility,
+                exposure, robust, train, config, n_regions,
+            )  # fmt: skip
+            # Displacement: a few Adam steps per alternation through the shading normals, so
+            # that the sun direction is estimated on corrected normals (the coarse mesh's normals
+            # are off by degrees, which biases the direction).
+            if use_displacement and finest:
+                albedo_px, k_s_px, s_px = _px(reflectance, samples)
+                d, opt_state, _ = timed(
+                    "displacement", _displacement_steps, reflectance.displacement, opt_state,
+                    samples, albedo_px, lighting, k_s_px, s_px, visibility, exposure, robust,
+                    config.displacement_smoothness, config.displacement_magnitude,
+                    config.displacement_learning_rate, steps_each,
+                )  # fmt: skip
+                if not bool(jnp.all(jnp.isfinite(d))):
+                    raise PhotometricError(
+                        "the displacement map became non-finite; lower "
+                        "photometric.displacement_learning_rate"
+                    )
+                reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)
+                normal = shading_normals(samples, d)
+            # Sun direction: Gauss-Newton steps with the shadows of the current direction.
+            for _ in range(config.sun_steps if level < config.sun_levels else 0):
+                albedo_px, k_s_px, s_px = _px(reflectance, samples)
+                step, before = timed("sun_steps", _direction_step, samples, normal, albedo_px,
+                                     lighting, k_s_px, s_px, visibility, exposure, robust,
+                                     damping, config.sun_colour)  # fmt: skip
+                direction = _moved(lighting.sun_direction, step)
+                sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px,
+                                           visibility, exposure, direction, robust,
+                                           config.sun_colour)  # fmt: skip
+                moved = Lighting(direction, sun_rgb, sky)
+                after, _ = _cost(
+                    samples, normal, reflectance, moved, visibility, exposure, robust, 1e9
+                )
+                if after <= float(before):
+                    lighting, damping = moved, max(damping / 3, 1e-6)
+                else:
+                    damping *= 10
+            visibility = timed("shadows", shadows, lighting.sun_direction)
+            cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
+                               config.robust_scale)  # fmt: skip
+            if not math.isfinite(cost):
+                raise PhotometricError(
+                    f"the photometric cost became {cost} at alternation {iteration}; check the "
+                    "capture's images for NaN or Inf, or lower photometric.robust_scale"
+                )
+            robust = _robust_weights(pred - samples.color, weight, config.robust_scale)
+            history.append({"stage": "alternation", "level": level_size, "iteration": iteration,
+                            "cost": cost,
+                            "seconds": time.perf_counter() - start,
+                            "sun_direction": np.asarray(lighting.sun_direction).tolist(),
+                            })  # fmt: skip
+            report(f"alternations at {level_size}² texels", iteration + 1, cost)
+            iteration += 1
+            if abs(previous_cost - cost) <= config.rtol * abs(cost):
+                converged = True
+                break
+            previous_cost = cost
+        if saver:
+            saver.save({
+                "search_costs": search_costs, "level": level, "iteration": iteration,
+                "converged": converged, "history": json.dumps(history),
+                "sun_direction": lighting.sun_direction, "sun_rgb": lighting.sun_rgb,
+                "sky_sh": lighting.sky_sh, "albedo": reflectance.albedo, "k_s": reflectance.k_s,
+                "shininess": reflectance.shininess, "displacement": reflectance.displacement,
+                "exposure": exposure, "robust": robust, "observed": observed,
+                **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))},
+            })  # fmt: skip
+    timings.update(clock)
+    timings["alternations"] = time.perf_counter() - tick
+
+    # 4. Diagnostics.
+    tick = time.perf_counter()
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    few = subsample(samples, min(512, samples.weight.shape[1]))
+    few_normal = shading_normals(few, reflectance.displacement)
+    few_px = _px(reflectance, few)
+    few_vis = visibility[:, : few.weight.shape[1]]
+    cov = _direction_covariance(few, few_normal, few_px[0], lighting, few_px[1], few_px[2],
+                                few_vis, exposure, robust[:, : few.weight.shape[1]])  # fmt: skip
+    std_deg = math.degrees(math.sqrt(max(float(jnp.max(jnp.linalg.eigvalsh(cov))), 0.0)))
+    diagnostics = _diagnostics(samples, normal, lighting, visibility, weight, observed,
+                               std_deg, converged, search_costs, candidates, inputs)  # fmt: skip
+    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure)
+    diagnostics.update(_scores(pred, samples, inputs.train))
+    timings["diagnostics"] = time.perf_counter() - tick
+    timings["total"] = time.perf_counter() - start
+    return SceneFit(
+        lighting=lighting,
+        reflectance=reflectance,
+        exposure=exposure,
+        regions=inputs.regions,
+        diagnostics=diagnostics,
+        timings={k: round(v, 3) for k, v in timings.items()},
+        history=tuple(history),
+    )
+
+
+def _scores(pred, samples, train) -> dict:
+    """Return sample RMSE and PSNR (sRGB, skin samples) on training and held-out frames."""
+    from sunstage.capture import linear_to_srgb
+
+    out = {}
+    p = linear_to_srgb(np.clip(np.asarray(pred), 0, None))
+    o = linear_to_srgb(np.clip(np.asarray(samples.color), 0, None))
+    w = np.asarray(samples.weight) > 0
+    for name, frames in (("train", np.asarray(train)), ("heldout", ~np.asarray(train))):
+        sel = w & frames[:, None]
+        if sel.sum() == 0:
+            continue
+        mse = float(np.mean((p[sel] - o[sel]) ** 2))
+        out[f"{name}_sample_psnr"] = round(-10 * math.log10(max(mse, 1e-12)), 3)
+        out[f"{name}_samples"] = int(sel.sum())
+    return out
+
+
+def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_deg, converged,
+                 search_costs, candidates, inputs) -> dict:  # fmt: skip
+    """Return the identifiability numbers and the flags (see FLAGS)."""
+    sun_rgb = np.asarray(lighting.sun_rgb)
+    sky = np.asarray(lighting.sky_sh)
+    # Irradiance at normal incidence: the sun's E against the sky's mean irradiance (pi L00 Y00).
+    sky_irradiance = math.pi * 0.282095 * sky[0]
+    sun_to_sky = float(np.mean(sun_rgb) / max(float(np.mean(sky_irradiance)), 1e-6))
+    chroma = sun_rgb / max(float(np.sum(sun_rgb)), 1e-9) * 3
+    tint = float(np.max(chroma) / max(float(np.min(chroma)), 1e-6))
+    cos_l = np.asarray(jnp.sum(normal * lighting.sun_direction, axis=-1))
+    w = np.asarray(weight) > 0
+    lit = (np.asarray(visibility) > 0.5) & (cos_l > 0) & w
+    texels_total = float(np.sum(observed > 0)) or 1.0
+    # Sun angle range per region: spread of the angle between normal and sun over samples.
+    angles = np.degrees(np.arccos(np.clip(cos_l, -1, 1)))
+    region_range = {}
+    region = np.asarray(samples.region)
+    for r, name in enumerate(inputs.regions):
+        sel = w & (region == r)
+        if sel.sum() >= 20:
+            lo, hi = np.percentile(angles[sel], [5, 95])
+            region_range[name] = round(float(hi - lo), 1)
+    uv_lit = _splat(samples.uv, jnp.ones_like(samples.weight)[..., None],
+                    jnp.asarray(lit, jnp.float32), inputs.texture_size)[..., 0]  # fmt: skip
+    never_lit = float(np.sum((observed > 0) & (np.asarray(uv_lit) < 0.5)) / texels_total)
+    # Second-best basin of the search: a competing direction far from the best, nearly as good.
+    costs = np.asarray(search_costs)
+    order = np.argsort(costs)
+    best_dir = np.asarray(candidates[order[0]])
+    rival = next((float(costs[i] / costs[order[0]]) for i in order[1:]
+                  if np.degrees(np.arccos(np.clip(np.dot(candidates[i], best_dir), -1, 1))) > 30),
+                 math.inf)  # fmt: skip
+    flags = []
+    if sun_to_sky < 1.0:
+        flags.append("OVERCAST")
+    if tint > 1.6:
+        flags.append("TINTED_LIGHT")
+    size = inputs.texture_size
+    face_fraction = float(np.sum(np.asarray(observed) > 0.5)) / (size * size)
+    if np.mean(lit[w]) < 0.2 or (region_range and min(region_range.values()) < 20.0):
+        flags.append("LOW_COVERAGE")
+    if not converged or std_deg > 3.0 or rival < 1.02:
+        flags.append("NOT_CONVERGED")
+    return {
+        "flags": flags,
+        "sun_direction_std_deg": round(std_deg, 4),
+        "sun_to_sky_ratio": round(sun_to_sky, 4),
+        "sun_tint_ratio": round(tint, 4),
+        "search_rival_cost_ratio": round(rival, 4) if math.isfinite(rival) else None,
+        "lit_sample_fraction": round(float(np.mean(lit[w])), 4),
+        "texels_observed_fraction": round(face_fraction, 4),
+        "texels_never_lit_fraction": round(never_lit, 4),
+        "sun_angle_range_deg_by_region": region_range,
+        "converged": converged,
+    }
+
+
+def fit_inputs(model, capture, params: CoarseParams, config: PhotometricConfig,
+               sections=("rotation", "arc")) -> tuple[FitInputs, list]:  # fmt: skip
+    """Return the photometric ``FitInputs`` of a capture and its coarse fit, and the frames.
+
+    Frames are those the coarse fit used (same order); every ``holdout_every``-th is held
+    out of the solves and scored.
+    """
+    frames = [frame for frame in capture.frames if frame.section in sections]
+    if len(frames) != params.frames.rotation.shape[0]:
+        raise PhotometricError(
+            f"the coarse fit has {params.frames.rotation.shape[0]} frames but the capture "
+            f"{len(frames)}: re-run the coarse stage on this capture"
+        )
+    verts = posed_vertices(model, params)
+    cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
+    images = [frame.image() for frame in frames]
+    masks = [frame.mask() for frame in frames]
+    samples = gather_samples(model, verts, cameras, images, masks, config.samples_per_frame,
+                             config.seed)  # fmt: skip
+    train = np.ones(len(frames), bool)
+    if config.holdout_every:
+        train[config.holdout_every - 1 :: config.holdout_every] = False
+    inputs = FitInputs(
+        verts=verts,
+        samples=samples,
+        search=subsample(samples, config.search_samples_per_frame),
+        train=train,
+        texture_size=config.texture_size,
+        regions=regions(model),
+    )
+    return inputs, frames
+
+
+def _fingerprint(inputs: FitInputs, config: PhotometricConfig) -> str:
+    """Return a hash of the config and the samples: a checkpoint of other inputs is stale."""
+    digest = hashlib.sha256(repr(config).encode())
+    for array in (inputs.samples.color, inputs.samples.uv, inputs.samples.weight, inputs.train):
+        digest.update(np.ascontiguousarray(np.asarray(array)).tobytes())
+    return digest.hexdigest()[:16]
+
+
+class _Checkpoint:
+    """The photometric fit's state after its last finished step, in one ``.npz`` file."""
+
+    def __init__(self, path: Path, fingerprint: str):
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+
+    def save(self, state: dict) -> None:
+        from sunstage.io import write_npz
+
+        arrays = {k: np.asarray(v) for k, v in state.items()}
+        write_npz(self.path, {"fingerprint": np.asarray(self.fingerprint), **arrays})
+
+    def load(self) -> dict | None:
+        """Return the saved state, or None when there is none or it belongs to other inputs."""
+        if not self.path.is_file():
+            return None
+        try:
+            with np.load(self.path) as data:
+                state = {k: data[k] for k in data.files}
+        except (OSError, ValueError):
+            return None  # a damaged checkpoint: start over rather than fail
+        if str(state.pop("fingerprint", "")) != self.fingerprint:
+            return None
+        return state
