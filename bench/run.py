@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-BENCHMARKS = ("model", "render", "synth", "coarse")
+BENCHMARKS = ("model", "render", "synth", "coarse", "photometric")
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 

@@ -148,16 +148,19 @@ class PhotometricConfig:
     alternations: int = 4
     rtol: float = 1e-3  # relative cost change that ends a level
     sun_steps: int = 2
-    sun_levels: int = 1
+    sun_levels: int = 2
     sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
     exposure: bool = True  # a gain per frame
     # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
     specular: Literal["global", "region"] = "region"
     shininess_grid: tuple[float, ...] = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
-    # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun.
+    # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun;
+    # a ridge on bands 1-2 (relative to the mean normal-equation diagonal) keeps the sky
+    # from taking up the sun's low-frequency part (the paper's sky regularisers' role).
+    sky_ridge: float = 1.0
     shadows: Literal["soft", "hard", "off"] = "soft"
     shadow_resolution: int = 256
-    shadow_sharpness: float = 5000.0  # 1/m, the soft comparison's k
+    shadow_sharpness: float = 10000.0  # 1/m, the soft comparison's k
     shadow_bias: float = 0.01
     # Robust photometric term (linear RGB): Cauchy weights with this scale (IRLS).
     robust_scale: float = 0.05
@@ -188,6 +191,8 @@ class PhotometricConfig:
             raise ConfigError("photometric.shininess_grid must list positive exponents")
         if self.shadow_resolution < 32 or self.shadow_sharpness <= 0:
             raise ConfigError("photometric.shadow_resolution >= 32, shadow_sharpness > 0")
+        if self.sky_ridge < 0:
+            raise ConfigError("photometric.sky_ridge must be >= 0")
         if self.robust_scale <= 0 or self.albedo_smoothness < 0:
             raise ConfigError("photometric.robust_scale > 0 and albedo_smoothness >= 0")
         if self.displacement_steps < 0 or self.displacement_learning_rate <= 0:

@@ -271,7 +271,7 @@ def render_samples(samples, normal, albedo_px, lighting: Lighting, k_s_px, shini
     """Return the model's linear RGB ``(N, M, 3)`` at the samples."""
     cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
     sun = visibility[..., None] * (albedo_px / math.pi * cos_l[..., None]
-                                   + (k_s_px * lobe)[..., None]) * lighting.sun_rgb  # fmt: skip
+                                   + (k_s_px * lobe)[..., None]) * lighting.sun_rgb[None, None, :]  # fmt: skip
     sky = albedo_px / math.pi * sh9_irradiance(lighting.sky_sh, normal)
     return exposure[:, None, None] * (sun + sky)
 
@@ -347,7 +347,7 @@ def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, ex
     """
     size = previous.shape[0]
     cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
-    sun = visibility[..., None] * lighting.sun_rgb
+    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     factor = (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal)) / math.pi
     target = samples.color / exposure[:, None, None] - sun * (k_s_px * lobe)[..., None]
     scale2 = exposure[:, None] ** 2  # residuals are in image units
@@ -364,14 +364,20 @@ def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, ex
 
 @eqx.filter_jit
 def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, exposure,
-                light_dir, robust, sun_colour: bool):  # fmt: skip
-    """Return ``(sun_rgb (3,), sky_sh (9, 3))`` by weighted least squares, all else fixed."""
+                light_dir, robust, config: PhotometricConfig):  # fmt: skip
+    """Return ``(sun_rgb (3,), sky_sh (9, 3))`` by weighted least squares, all else fixed.
+
+    The sky's SH bands 1-2 get a ridge (``config.sky_ridge`` times the mean diagonal):
+    a clamped cosine is mostly low-frequency, so without it the sky's bands take up part
+    of the sun, and the sun's colour against the sky's is lost.
+    """
+    sun_colour = config.sun_colour
     cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px)
     sun_col = visibility[..., None] * (
         albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
     )  # (N, M, 3)
     band = jnp.asarray(_SH_BAND, normal.dtype)
-    basis = sh9_basis(normal) * band  # (N, M, 9)
+    basis = sh9_basis(normal) * band[None, None, :]  # (N, M, 9)
     sky_cols = albedo_px[..., None, :] / math.pi * basis[..., :, None]  # (N, M, 9, 3)
     e = exposure[:, None, None]
     # Per channel c: columns [e sun_col_c, e sky_cols_kc], unknowns [E_c, L_kc].
@@ -382,7 +388,7 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     rhs = jnp.einsum("pic,pc->ci", weighted, samples.color.reshape(-1, 3))
     # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
     scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
-    ridge = jnp.diag(jnp.asarray([0.0] + [1e-4] * 9, normal.dtype)) * scale
+    ridge = jnp.diag(jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype))[None] * scale
     if sun_colour:
         x = jnp.linalg.solve(gram + ridge, rhs[..., None])[..., 0]  # (3, 10)
         return x[:, 0], x[:, 1:].T
@@ -406,7 +412,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
-    sun = visibility[..., None] * lighting.sun_rgb
+    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     diffuse = (
         albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
     )
@@ -480,25 +486,25 @@ def _moved(direction, step):
 
 
 @eqx.filter_jit
-def _search_costs(search: Samples, albedo0, candidates, exposure, weight, sun_colour: bool):
+def _search_costs(search: Samples, albedo0, candidates, exposure, weight,
+                  config: PhotometricConfig):  # fmt: skip
     """Return each candidate direction's cost after two alternations (albedo, light),
     unshadowed and without specular (the search only has to land in the right basin)."""
     zeros = jnp.zeros(search.weight.shape)
     ones = jnp.ones(search.weight.shape)
-    config = PhotometricConfig(albedo_smoothness=0.5)
 
     def one(direction):
         albedo = albedo0
         for _ in range(2):
             albedo_px = sample_texture(albedo, search.uv)
             sun_rgb, sky = solve_light(search, search.normal, albedo_px, zeros, ones * 16.0,
-                                       ones, exposure, direction, weight, sun_colour)  # fmt: skip
+                                       ones, exposure, direction, weight, config)  # fmt: skip
             lighting = Lighting(direction, sun_rgb, sky)
             albedo, _ = solve_albedo(search, search.normal, lighting, zeros, ones * 16.0, ones,
                                      exposure, weight, albedo, config)  # fmt: skip
         albedo_px = sample_texture(albedo, search.uv)
         sun_rgb, sky = solve_light(search, search.normal, albedo_px, zeros, ones * 16.0, ones,
-                                   exposure, direction, weight, sun_colour)  # fmt: skip
+                                   exposure, direction, weight, config)  # fmt: skip
         pred = render_samples(search, search.normal, albedo_px, Lighting(direction, sun_rgb, sky),
                               zeros, ones * 16.0, ones, exposure)  # fmt: skip
         r = pred - search.color
@@ -508,24 +514,44 @@ def _search_costs(search: Samples, albedo0, candidates, exposure, weight, sun_co
     return jax.lax.map(one, candidates)
 
 
+def _project(samples, normal, reflectance, direction, visibility, exposure, robust,
+             config: PhotometricConfig):  # fmt: skip
+    """Return ``(reflectance, lighting)`` with the sun RGB, sky and albedo re-solved in
+    closed form for a sun ``direction`` (light, then albedo, then light again)."""
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
+                               direction, robust, config)  # fmt: skip
+    lighting = Lighting(direction, sun_rgb, sky)
+    albedo, _ = solve_albedo(samples, normal, lighting, k_s_px, s_px, visibility, exposure,
+                             robust, reflectance.albedo, config)  # fmt: skip
+    reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
+    albedo_px = sample_texture(albedo, samples.uv)
+    sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
+                               direction, robust, config)  # fmt: skip
+    return reflectance, Lighting(direction, sun_rgb, sky)
+
+
+_project_jit = eqx.filter_jit(_project)
+
+
 @eqx.filter_jit
-def _direction_step(samples, normal, albedo_px, lighting, k_s_px, shininess_px, visibility,
-                    exposure, robust, damping, sun_colour: bool):  # fmt: skip
+def _direction_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
+                    damping, config: PhotometricConfig):  # fmt: skip
     """Return a damped Gauss-Newton step (2,) for the sun direction and the cost before it.
 
-    Variable projection: the sun RGB and the sky, which trade against the direction most
-    (a sky's first SH band is a broad directional light), are re-solved in closed form
-    inside the residual, so the step accounts for them; albedo and shadows are held.
+    Variable projection: the sun RGB, the sky and the albedo, which all trade against the
+    direction (a sky's first SH band is a broad directional light; albedo takes up shading),
+    are re-solved in closed form inside the residual (:func:`_project`), so the step
+    accounts for their response; specular, exposure and shadows are held.
     """
 
     def residual(step):
         direction = _moved(lighting.sun_direction, step)
-        sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, shininess_px,
-                                   visibility, exposure, direction, robust,
-                                   sun_colour)  # fmt: skip
-        moved = Lighting(direction, sun_rgb, sky)
-        pred = render_samples(samples, normal, albedo_px, moved, k_s_px, shininess_px,
-                              visibility, exposure)  # fmt: skip
+        refl, moved = _project(samples, normal, reflectance, direction, visibility, exposure,
+                               robust, config)  # fmt: skip
+        albedo_px, k_s_px, s_px = _px(refl, samples)
+        pred = render_samples(samples, normal, albedo_px, moved, k_s_px, s_px, visibility,
+                              exposure)  # fmt: skip
         return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
 
     zero = jnp.zeros(2)
@@ -668,7 +694,7 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
     solves: sun RGB and sky, albedo, specular, exposure (each given the others)."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
-                               lighting.sun_direction, robust, config.sun_colour)  # fmt: skip
+                               lighting.sun_direction, robust, config)  # fmt: skip
     lighting = Lighting(lighting.sun_direction, sun_rgb, sky)
     albedo, observed = solve_albedo(samples, normal, lighting, k_s_px, s_px, visibility,
                                     exposure, robust, reflectance.albedo, config)  # fmt: skip
@@ -745,7 +771,7 @@ def photometric_fit(
         search_costs = jnp.asarray(resumed["search_costs"])
     else:
         search_costs = _search_costs(search, albedo_search, candidates, exposure,
-                                     search_weight, config.sun_colour)  # fmt: skip
+                                     search_weight, config)  # fmt: skip
     best = int(jnp.argmin(search_costs))
     direction = candidates[best]
     timings["sun_search"] = time.perf_counter() - tick
@@ -799,10 +825,12 @@ def photometric_fit(
         observed = jnp.asarray(resumed["observed"])
         leaves = [jnp.asarray(resumed[f"adam_{i}"]) for i in range(len(jax.tree.leaves(opt_state)))]
         opt_state = jax.tree.unflatten(jax.tree.structure(opt_state), leaves)
-        if use_displacement:
-            normal = shading_normals(samples, reflectance.displacement)
+        # Displacement is fitted on the finest level only, after every checkpoint but the
+        # last: the saved map is still zero and the base normals stand.
+        shadows.budget = int(resumed["shadow_budget"])  # the same compiled shadow pass
         visibility = timed("shadows", shadows, lighting.sun_direction)
         iteration, converged = int(resumed["iteration"]), bool(resumed["converged"])
+        damping = float(resumed["damping"])
         history = list(json.loads(str(resumed["history"])))
         report(
             f"resumed after texture level {levels[first_level - 1]}² from {checkpoint}", None, None
@@ -842,20 +870,18 @@ def photometric_fit(
                 normal = shading_normals(samples, d)
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
             for _ in range(config.sun_steps if level < config.sun_levels else 0):
-                albedo_px, k_s_px, s_px = _px(reflectance, samples)
-                step, before = timed("sun_steps", _direction_step, samples, normal, albedo_px,
-                                     lighting, k_s_px, s_px, visibility, exposure, robust,
-                                     damping, config.sun_colour)  # fmt: skip
+                step, before = timed("sun_steps", _direction_step, samples, normal,
+                                     reflectance, lighting, visibility, exposure, robust,
+                                     damping, config)  # fmt: skip
                 direction = _moved(lighting.sun_direction, step)
-                sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px,
-                                           visibility, exposure, direction, robust,
-                                           config.sun_colour)  # fmt: skip
-                moved = Lighting(direction, sun_rgb, sky)
+                projected, moved = _project_jit(samples, normal, reflectance, direction,
+                                                visibility, exposure, robust, config)  # fmt: skip
                 after, _ = _cost(
-                    samples, normal, reflectance, moved, visibility, exposure, robust, 1e9
+                    samples, normal, projected, moved, visibility, exposure, robust, 1e9
                 )
                 if after <= float(before):
-                    lighting, damping = moved, max(damping / 3, 1e-6)
+                    lighting, reflectance = moved, projected
+                    damping = max(damping / 3, 1e-6)
                 else:
                     damping *= 10
             visibility = timed("shadows", shadows, lighting.sun_direction)
@@ -885,7 +911,8 @@ def photometric_fit(
                 "sun_direction": lighting.sun_direction, "sun_rgb": lighting.sun_rgb,
                 "sky_sh": lighting.sky_sh, "albedo": reflectance.albedo, "k_s": reflectance.k_s,
                 "shininess": reflectance.shininess, "displacement": reflectance.displacement,
-                "exposure": exposure, "robust": robust, "observed": observed,
+                "exposure": exposure, "robust": robust, "observed": observed, "damping": damping,
+                "shadow_budget": shadows.budget,
                 **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))},
             })  # fmt: skip
     timings.update(clock)
@@ -946,7 +973,7 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
     sun_to_sky = float(np.mean(sun_rgb) / max(float(np.mean(sky_irradiance)), 1e-6))
     chroma = sun_rgb / max(float(np.sum(sun_rgb)), 1e-9) * 3
     tint = float(np.max(chroma) / max(float(np.min(chroma)), 1e-6))
-    cos_l = np.asarray(jnp.sum(normal * lighting.sun_direction, axis=-1))
+    cos_l = np.asarray(jnp.sum(normal * lighting.sun_direction[None, None, :], axis=-1))
     w = np.asarray(weight) > 0
     lit = (np.asarray(visibility) > 0.5) & (cos_l > 0) & w
     texels_total = float(np.sum(observed > 0)) or 1.0
@@ -1007,24 +1034,29 @@ def fit_inputs(model, capture, params: CoarseParams, config: PhotometricConfig,
             f"the coarse fit has {params.frames.rotation.shape[0]} frames but the capture "
             f"{len(frames)}: re-run the coarse stage on this capture"
         )
-    verts = posed_vertices(model, params)
     cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
+    inputs = inputs_from_geometry(model, posed_vertices(model, params), cameras, frames, config)
+    return inputs, frames
+
+
+def inputs_from_geometry(model, verts: np.ndarray, cameras: list, frames: list,
+                         config: PhotometricConfig) -> FitInputs:  # fmt: skip
+    """Return ``FitInputs`` for given per-frame world vertices ``(N, V, 3)`` and cameras."""
     images = [frame.image() for frame in frames]
     masks = [frame.mask() for frame in frames]
     samples = gather_samples(model, verts, cameras, images, masks, config.samples_per_frame,
                              config.seed)  # fmt: skip
     train = np.ones(len(frames), bool)
-    if config.holdout_every:
+    if config.holdout_every and len(frames) >= 2 * config.holdout_every:
         train[config.holdout_every - 1 :: config.holdout_every] = False
-    inputs = FitInputs(
-        verts=verts,
+    return FitInputs(
+        verts=np.asarray(verts, np.float32),
         samples=samples,
         search=subsample(samples, config.search_samples_per_frame),
         train=train,
         texture_size=config.texture_size,
         regions=regions(model),
     )
-    return inputs, frames
 
 
 def _fingerprint(inputs: FitInputs, config: PhotometricConfig) -> str:

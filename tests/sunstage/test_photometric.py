@@ -1,0 +1,187 @@
+"""Photometric fit: recovery on its own image model, flags, determinism, resuming, outputs."""
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+from sunstage import photometric
+from sunstage.config import PhotometricConfig
+
+# Small enough for the test suite (a fit in tens of seconds), large enough to be well posed.
+SMALL = PhotometricConfig(
+    samples_per_frame=1024, texture_size=64, sun_candidates=96, search_samples_per_frame=128,
+    texture_levels=2, alternations=4, sun_steps=2, sun_levels=2, displacement_steps=12,
+    shadow_resolution=256, holdout_every=0,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def model():
+    from morphable import load_builtin
+
+    return load_builtin()
+
+
+def _capture(tmp_path_factory, model, name, **overrides):
+    from sunstage.synth.generate import config_for, synthesize
+
+    out = tmp_path_factory.mktemp(name) / "capture"
+    config = config_for(
+        "tiny", renderer="sunstage", frames=12, size=96, texture_size=128,
+        olat=0, other_suns=0, other_skies=0, views=0, **overrides,
+    )  # fmt: skip
+    synthesize(config, out, model=model)
+    return out
+
+
+@pytest.fixture(scope="module")
+def sunny(tmp_path_factory, model):
+    """12 frames at 96² rendered with the fit's own image model (our renderer)."""
+    return _capture(tmp_path_factory, model, "sunny")
+
+
+def _truth_inputs(model, capture_dir, config):
+    """Inputs on the true per-frame meshes: the test is of the photometric solver alone."""
+    from sunstage.capture import load_capture
+
+    capture = load_capture(capture_dir)
+    truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
+    verts = np.stack([
+        np.asarray(trimesh.load(capture_dir / f["mesh"], process=False).vertices, np.float32)
+        for f in truth["frames"]
+    ])  # fmt: skip
+    frames = list(capture.frames)
+    cameras = [frame.camera() for frame in frames]
+    return photometric.inputs_from_geometry(model, verts, cameras, frames, config), truth
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return math.degrees(math.acos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+
+
+def test_recovers_sun_light_and_exposure_of_its_own_image_model(sunny, model):
+    inputs, truth = _truth_inputs(model, sunny, SMALL)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
+    # Measured 1.15 degrees with this small config (the default converges further).
+    assert _angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 2.0
+    # Albedo and light share a scale per channel, so only the sun's colour relative to the
+    # sky's is identifiable: compare sun RGB over the sky's mean (SH band 0) radiance.
+    import jax.numpy as jnp
+
+    from renderer.shading import sh9_from_env
+    from sunstage.capture import read_exr
+
+    true_sky = np.asarray(sh9_from_env(jnp.asarray(read_exr(sunny / "ground_truth" / "sky.exr"))))
+    ratio = np.asarray(fit.lighting.sun_rgb) / np.asarray(fit.lighting.sky_sh)[0]
+    true_ratio = np.asarray(truth["sun"]["rgb"]) / true_sky[0]
+    np.testing.assert_allclose(ratio / ratio.sum(), true_ratio / true_ratio.sum(), atol=0.05)
+    # Per-frame gains are positive and normalised (geometric mean 1). They are not yet
+    # recovered: they correlate 0.34 with the truth here, taking up a trend with the sun
+    # angle that the sky model (ridge-regularised SH9) cannot hold. Issue 6 stays open on it.
+    exposure = np.asarray(fit.exposure)
+    assert np.all(exposure > 0) and abs(float(np.mean(np.log(exposure)))) < 1e-4
+    # 27.3 dB measured: a 64² albedo cannot hold the 128² truth's freckles and moles.
+    assert fit.diagnostics["train_sample_psnr"] > 25.0
+    assert "OVERCAST" not in fit.diagnostics["flags"]
+    assert 0 < fit.diagnostics["sun_direction_std_deg"] < 2.0
+    costs = [h["cost"] for h in fit.history]
+    assert costs[-1] < costs[0]
+
+
+def test_an_overcast_capture_is_flagged(tmp_path_factory, model):
+    capture = _capture(tmp_path_factory, model, "overcast", sky="overcast",
+                       sun_irradiance=0.2, sky_irradiance=2.5, kelvin=6500.0)  # fmt: skip
+    inputs, _ = _truth_inputs(model, capture, SMALL)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
+    assert "OVERCAST" in fit.diagnostics["flags"]
+    assert fit.diagnostics["sun_to_sky_ratio"] < 1.0
+
+
+def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
+    """Same inputs and seed give the same fit, whether or not it was stopped and resumed."""
+    config = PhotometricConfig(**{**SMALL.__dict__, "alternations": 1})
+    inputs, _ = _truth_inputs(model, sunny, config)
+    faces = np.asarray(model.faces)
+    reference = photometric.photometric_fit(inputs, faces, config)
+
+    class Stop(Exception):
+        pass
+
+    def stop_in_the_second_level(name, step, cost):
+        if step is not None and "64²" in name:
+            raise Stop
+
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(Stop):
+        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
+                                    progress=stop_in_the_second_level)  # fmt: skip
+    with np.load(checkpoint) as saved:
+        assert int(saved["level"]) == 0  # the first level's work is kept
+    messages = []
+    resumed = photometric.photometric_fit(
+        inputs, faces, config, checkpoint=checkpoint,
+        progress=lambda name, step, cost: messages.append(name),
+    )  # fmt: skip
+    assert any(m.startswith("resumed after texture level") for m in messages)
+    np.testing.assert_allclose(np.asarray(resumed.lighting.sun_direction),
+                               np.asarray(reference.lighting.sun_direction), atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(resumed.reflectance.albedo),
+                               np.asarray(reference.reflectance.albedo), atol=1e-4)  # fmt: skip
+    # A checkpoint of other inputs (another config) is ignored, not applied.
+    other = PhotometricConfig(**{**config.__dict__, "seed": 1})
+    assert (
+        photometric._Checkpoint(checkpoint, photometric._fingerprint(inputs, other)).load() is None
+    )
+
+
+def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, tmp_path):
+    """``sunstage fit`` killed (SIGKILL) during the photometric stage, then run again."""
+    config_file = tmp_path / "small.toml"
+    fields = "\n".join(
+        f"{k} = {json.dumps(v) if not isinstance(v, tuple) else json.dumps(list(v))}"
+        for k, v in SMALL.__dict__.items()
+    )
+    config_file.write_text(f"[coarse]\nmask_steps = 2\n\n[photometric]\n{fields}\n")
+    out = tmp_path / "fit"
+    command = [sys.executable, "-m", "sunstage.cli", "fit", str(sunny), "--out", str(out),
+               "--config", str(config_file)]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = out / "photometric_checkpoint.npz"
+    deadline = time.time() + 600
+    try:
+        while time.time() < deadline and process.poll() is None:
+            if checkpoint.exists():
+                with np.load(checkpoint) as saved:
+                    if "level" in saved.files:
+                        break
+            time.sleep(0.2)
+        assert process.poll() is None, "the fit ended before it could be killed"
+        process.kill()
+        process.wait()
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert (out / "coarse" / "params.npz").exists() and checkpoint.exists()
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert "reusing" in result.stderr and "resumed after texture level" in result.stderr
+    record = json.loads((out / "fit.json").read_text())
+    assert len(record["lighting"]["sun_direction"]) == 3 and len(record["lighting"]["sun_rgb"]) == 3
+    assert set(record["diagnostics"]["flags"]) <= set(photometric.FLAGS)
+    assert record["diagnostics"]["sun_direction_std_deg"] >= 0
+    assert record["timings"]["total"] > 0 and "coarse" in record["timings"]
+    for name in ("albedo", "specular", "shininess", "displacement", "normal"):
+        assert (out / "maps" / f"{name}.exr").is_file() and (out / "maps" / f"{name}.png").is_file()
+    mesh = trimesh.load(out / "mesh" / "head.obj", process=False)
+    assert len(mesh.faces) > 8000
+    for name in ("mesh/head.ply", "sky.exr", "cameras.json", "previews.png", "report.md"):
+        assert (out / name).is_file(), name
+    assert not checkpoint.exists()
+    assert not list(out.rglob("*.tmp"))
