@@ -114,8 +114,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             sun_dir, sun_rgb, sky = light.sun.direction, light.sun.rgb, np.zeros((9, 3))
             group = "sun"
         elif light.sun is not None:
-            from renderer.shading import sh9_from_env
             import jax.numpy as jnp
+
+            from renderer.shading import sh9_from_env
 
             env = read_exr(capture_dir / light.env_map) * light.env_scale
             sun_dir, sun_rgb = light.sun.direction, light.sun.rgb
@@ -139,8 +140,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
 
     true_small = cv2.resize(true_albedo, (size, size), interpolation=cv2.INTER_AREA)
     skin = np.asarray(model.region_uv_masks(size))[list(model.region_names).index("skin")]
-    from sunstage.photometric import _splat
     import jax.numpy as jnp
+
+    from sunstage.photometric import _splat
 
     s = inputs.samples
     seen = (
@@ -159,7 +161,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             "coarse": round(coarse_s, 1),
             "photometric": round(photometric_s, 1),
             **fit.timings,
-        },  # fmt: skip
+        },
         "sun_error_deg": round(sun_error, 3),
         "sun_direction_std_deg": fit.diagnostics["sun_direction_std_deg"],
         "flags": fit.diagnostics["flags"],

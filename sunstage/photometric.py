@@ -270,8 +270,8 @@ def render_samples(samples, normal, albedo_px, lighting: Lighting, k_s_px, shini
                    visibility, exposure):  # fmt: skip
     """Return the model's linear RGB ``(N, M, 3)`` at the samples."""
     cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
-    sun = visibility[..., None] * (albedo_px / math.pi * cos_l[..., None]
-                                   + (k_s_px * lobe)[..., None]) * lighting.sun_rgb[None, None, :]  # fmt: skip
+    reflected = albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
+    sun = visibility[..., None] * reflected * lighting.sun_rgb[None, None, :]
     sky = albedo_px / math.pi * sh9_irradiance(lighting.sky_sh, normal)
     return exposure[:, None, None] * (sun + sky)
 

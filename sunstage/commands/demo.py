@@ -3,8 +3,9 @@
 Today that is: the built-in head model rendered by the differentiable renderer under a sun
 with soft shadows and a sky; a small synthetic capture (Mitsuba 3) with ground truth; and
 the coarse fit of head pose, scale and expression to that capture's landmarks, scored
-against the ground truth. The photometric fit is a later stage; until it exists the demo
-says so ("no fit yet") instead of pretending.
+against the ground truth; then the photometric fit on it (fit.json, maps, mesh, previews),
+its sun direction scored against the truth. Without a capture (``--capture-frames 0``)
+the demo says "no fit yet" instead of pretending.
 """
 
 from __future__ import annotations
@@ -128,8 +129,10 @@ def run(args: argparse.Namespace) -> int:
         if args.capture_frames
         else None
     )
+    photometric = _photometric_on_synthetic(out, model, console) if coarse else None
     status = {
         "coarse_fit": coarse,
+        "photometric_fit": photometric,
         "model": model.name,
         "vertices": model.n_vertices,
         "triangles": int(faces.shape[0]),
@@ -137,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
         "render_ms_median_after_first": round(1e3 * float(np.median(timings[1:] or timings)), 2),
         "first_render_s_incl_compile": round(timings[0], 3),
         "views": args.views,
-        "fit": None,
-        "fit_status": "no fit yet: the photometric fit is not built (coarse fit only)",
+        "fit": "fit/fit.json" if photometric else None,
+        "fit_status": "photometric fit written" if photometric else "no fit yet (no capture)",
     }
     write_json(out / "status.json", status)
     lines = [
@@ -166,13 +169,56 @@ def run(args: argparse.Namespace) -> int:
             if coarse
             else []
         ),
-        "**No fit yet**: the photometric fit is not built.",
-        "",
+        *(
+            [
+                f"Photometric fit (`fit/`: `fit.json`, `maps/`, `mesh/`, `report.md`): sun "
+                f"direction {photometric['sun_error_deg']} deg from the truth (1σ estimate "
+                f"{photometric['sun_direction_std_deg']} deg), skin-sample PSNR "
+                f"{photometric['train_sample_psnr']} dB; flags: "
+                f"{', '.join(photometric['flags']) or 'none'}; {photometric['seconds']} s.",
+                "",
+                "![observed | fit](fit/previews.png)",
+                "",
+            ]
+            if photometric
+            else ["**No fit yet**: run with a capture (`--capture-frames`).", ""]
+        ),
     ]
     write_text(out / "report.md", "\n".join(lines))
     console.print(f"wrote {out / 'report.md'} and {args.views} renders under {out / 'renders'}")
-    console.print("[yellow]no fit yet[/yellow]: the photometric fit is not built (coarse fit only)")
+    if photometric is None:
+        console.print("[yellow]no fit yet[/yellow]: no synthetic capture was fitted")
     return 0
+
+
+def _photometric_on_synthetic(out: Path, model, console: Console) -> dict:
+    """Run the photometric stage on the demo capture's coarse fit; score the sun direction."""
+    import json
+    import math
+
+    from sunstage.capture import load_capture
+    from sunstage.commands.fit import _photometric
+    from sunstage.config import load_config
+
+    capture_dir = out / "capture"
+    tick = time.perf_counter()
+    _photometric(load_capture(capture_dir), load_config("default"), model, out / "fit", False,
+                 console)  # fmt: skip
+    record = json.loads((out / "fit" / "fit.json").read_text())
+    truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
+    fitted, true = (
+        np.asarray(record["lighting"]["sun_direction"]),
+        np.asarray(truth["sun"]["direction"]),
+    )
+    cos = float(fitted @ true / np.linalg.norm(fitted) / np.linalg.norm(true))
+    diagnostics = record["diagnostics"]
+    return {
+        "sun_error_deg": round(math.degrees(math.acos(min(1.0, max(-1.0, cos)))), 2),
+        "sun_direction_std_deg": round(diagnostics["sun_direction_std_deg"], 2),
+        "train_sample_psnr": diagnostics.get("train_sample_psnr"),
+        "flags": diagnostics["flags"],
+        "seconds": round(time.perf_counter() - tick, 1),
+    }
 
 
 def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dict:
@@ -193,7 +239,7 @@ def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dic
     save_config(config, out / "fit_config.toml")
     with console.status("coarse fit (landmarks, then silhouettes)"):
         fit = coarse_fit(model, observations, config.coarse, masks)
-    save_coarse_fit(fit, out / "coarse", frame_indices=[shot.index for shot in shots])
+    save_coarse_fit(fit, out / "fit" / "coarse", frame_indices=[shot.index for shot in shots])
     errors = coarse_errors(
         model, fit.params, [shot.index for shot in shots], load_truth(capture_dir)
     )
