@@ -208,6 +208,10 @@ def gather_samples(
         need = int(tile_count(camera.project(jnp.asarray(verts[i]))[0], faces, camera.resolution))
         budget = max(budget, int(need * 1.2) + 256)
     for i, camera in enumerate(cameras):
+        if not np.all(np.isfinite(images[i])):
+            raise PhotometricError(
+                f"frame {i} has NaN or Inf pixels: re-export it (8-bit PNG or a finite EXR)"
+            )
         tri_id, bary, overflow = _raster_one(jnp.asarray(verts[i]), faces, camera, budget)
         if bool(overflow):
             raise PhotometricError(f"frame {i}: rasterizer tile budget overflow (a bug)")

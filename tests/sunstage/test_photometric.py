@@ -185,3 +185,19 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, t
         assert (out / name).is_file(), name
     assert not checkpoint.exists()
     assert not list(out.rglob("*.tmp"))
+
+
+def test_a_frame_with_nan_pixels_is_a_clear_error(sunny, model):
+    from sunstage.capture import load_capture
+
+    frames = list(load_capture(sunny).frames)[:2]
+    images = [frame.image().copy() for frame in frames]
+    images[1][10, 10, 0] = np.nan
+    truth = json.loads((sunny / "ground_truth" / "scene.json").read_text())
+    verts = np.stack([
+        np.asarray(trimesh.load(sunny / f["mesh"], process=False).vertices, np.float32)
+        for f in truth["frames"][:2]
+    ])  # fmt: skip
+    cameras = [frame.camera() for frame in frames]
+    with pytest.raises(photometric.PhotometricError, match="frame 1 has NaN"):
+        photometric.gather_samples(model, verts, cameras, images, [None, None], 64, 0)
