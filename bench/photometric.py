@@ -58,6 +58,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     from sunstage.coarse import coarse_fit, observations_from_capture, with_focal
     from sunstage.config import load_config
     from sunstage.io import write_bytes_from_figure, write_json
+    from sunstage.metrics import angle_deg
     from sunstage.photometric import fit_inputs, photometric_fit, posed_vertices
     from sunstage.render_fit import FitRenderer, env_as_sun_and_sky
 
@@ -77,11 +78,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     import json
 
     truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
-    true_sun = np.asarray(truth["sun"]["direction"])
-    fitted_sun = np.asarray(fit.lighting.sun_direction, np.float64)
-    sun_error = math.degrees(
-        math.acos(np.clip(fitted_sun @ true_sun / np.linalg.norm(true_sun), -1, 1))
-    )
+    sun_error = float(angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]))
 
     cameras = [with_focal(frame.camera(), coarse.params.camera) for frame in frames]
     verts = posed_vertices(model, coarse.params)

@@ -43,6 +43,17 @@ _PAIRS_PER_BATCH = 200_000
 # Rotations and similarities
 
 
+def angle_deg(a, b) -> np.ndarray:
+    """Return the angle in degrees between direction vectors ``(..., 3)`` (any lengths).
+
+    ``atan2(|a x b|, a . b)`` rather than ``acos`` of the cosine, which loses precision
+    for small angles (the regime a sun-direction error lives in).
+    """
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    cross = np.linalg.norm(np.cross(a, b), axis=-1)
+    return np.degrees(np.arctan2(cross, np.sum(a * b, axis=-1)))
+
+
 def rotation_error_deg(fitted: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Return the geodesic angle in degrees between rotation matrices.
 

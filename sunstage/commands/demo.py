@@ -194,11 +194,11 @@ def run(args: argparse.Namespace) -> int:
 def _photometric_on_synthetic(out: Path, model, console: Console) -> dict:
     """Run the photometric stage on the demo capture's coarse fit; score the sun direction."""
     import json
-    import math
 
     from sunstage.capture import load_capture
     from sunstage.commands.fit import _photometric
     from sunstage.config import load_config
+    from sunstage.metrics import angle_deg
 
     capture_dir = out / "capture"
     tick = time.perf_counter()
@@ -206,14 +206,10 @@ def _photometric_on_synthetic(out: Path, model, console: Console) -> dict:
                  console)  # fmt: skip
     record = json.loads((out / "fit" / "fit.json").read_text())
     truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
-    fitted, true = (
-        np.asarray(record["lighting"]["sun_direction"]),
-        np.asarray(truth["sun"]["direction"]),
-    )
-    cos = float(fitted @ true / np.linalg.norm(fitted) / np.linalg.norm(true))
+    error = angle_deg(record["lighting"]["sun_direction"], truth["sun"]["direction"])
     diagnostics = record["diagnostics"]
     return {
-        "sun_error_deg": round(math.degrees(math.acos(min(1.0, max(-1.0, cos)))), 2),
+        "sun_error_deg": round(float(error), 2),
         "sun_direction_std_deg": round(diagnostics["sun_direction_std_deg"], 2),
         "train_sample_psnr": diagnostics.get("train_sample_psnr"),
         "flags": diagnostics["flags"],

@@ -283,3 +283,14 @@ def test_skin_iou_on_hand_made_masks():
         skin_iou(predicted.astype(np.uint8) * 255, mask)
     with pytest.raises(ValueError, match="predictions"):
         skin_iou_many([predicted], [mask, mask])
+
+
+def test_angle_between_directions_is_exact_at_small_and_large_angles():
+    from sunstage.metrics import angle_deg
+
+    for degrees in (1e-4, 0.5, 90.0, 179.0):
+        t = np.radians(degrees)
+        # Unnormalised on purpose: only the directions matter.
+        assert (
+            abs(float(angle_deg([2.0, 0, 0], [3 * np.cos(t), 3 * np.sin(t), 0])) - degrees) < 1e-7
+        )

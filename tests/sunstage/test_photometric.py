@@ -1,7 +1,6 @@
 """Photometric fit: recovery on its own image model, flags, determinism, resuming, outputs."""
 
 import json
-import math
 import subprocess
 import sys
 import time
@@ -12,6 +11,7 @@ import trimesh
 
 from sunstage import photometric
 from sunstage.config import PhotometricConfig
+from sunstage.metrics import angle_deg
 
 # Small enough for the test suite (a fit in tens of seconds), large enough to be well posed.
 SMALL = PhotometricConfig(
@@ -61,16 +61,11 @@ def _truth_inputs(model, capture_dir, config):
     return photometric.inputs_from_geometry(model, verts, cameras, frames, config), truth
 
 
-def _angle_deg(a, b) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return math.degrees(math.acos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
-
-
 def test_recovers_sun_light_and_exposure_of_its_own_image_model(sunny, model):
     inputs, truth = _truth_inputs(model, sunny, SMALL)
     fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
     # Measured 1.15 degrees with this small config (the default converges further).
-    assert _angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 2.0
+    assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 2.0
     # Albedo and light share a scale per channel, so only the sun's colour relative to the
     # sky's is identifiable: compare sun RGB over the sky's mean (SH band 0) radiance.
     import jax.numpy as jnp
