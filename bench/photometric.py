@@ -45,6 +45,10 @@ def _psnr(render, target, mask, align: bool) -> float:
     return -10.0 * math.log10(max(float(np.mean((a - b) ** 2)), 1e-12))
 
 
+def _median(values: list[float]) -> float | None:
+    return round(float(np.median(values)), 3) if values else None
+
+
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/photometric.json``."""
     import matplotlib
@@ -55,11 +59,11 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     from bench.coarse import _capture
     from morphable import load_builtin
     from sunstage.capture import load_capture, read_exr
-    from sunstage.coarse import coarse_fit, observations_from_capture, with_focal
+    from sunstage.coarse import coarse_fit, observations_from_capture
     from sunstage.config import load_config
     from sunstage.io import write_bytes_from_figure, write_json
     from sunstage.metrics import angle_deg
-    from sunstage.photometric import fit_inputs, photometric_fit, posed_vertices
+    from sunstage.photometric import fit_inputs, photometric_fit
     from sunstage.render_fit import FitRenderer, env_as_sun_and_sky
 
     capture_dir = _capture(quick, out_dir)
@@ -71,7 +75,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     coarse = coarse_fit(model, observations, config.coarse, masks)
     coarse_s = time.perf_counter() - start
     tick = time.perf_counter()
-    inputs, frames = fit_inputs(model, capture, coarse.params, config.photometric)
+    inputs, frames, cameras = fit_inputs(model, capture, coarse.params, config.photometric)
     fit = photometric_fit(inputs, np.asarray(model.faces), config.photometric)
     photometric_s = time.perf_counter() - tick
 
@@ -80,8 +84,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
     sun_error = float(angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]))
 
-    cameras = [with_focal(frame.camera(), coarse.params.camera) for frame in frames]
-    verts = posed_vertices(model, coarse.params)
+    verts = inputs.verts
     renderer = FitRenderer(model, fit.reflectance, fit.regions, cameras[0].width, cameras[0].height)
     step = 1 if quick else 5
     train_psnr, normal_errors = [], []
@@ -164,18 +167,11 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "flags": fit.diagnostics["flags"],
         "train_psnr_median": round(float(np.median(train_psnr)), 3),
         "train_frames_scored": len(train_psnr),
-        "relight_sun_psnr": round(float(np.median(relight["sun"]["raw"])), 3)
-        if relight["sun"]["raw"]
-        else None,
-        "relight_sun_psnr_aligned": round(float(np.median(relight["sun"]["aligned"])), 3)
-        if relight["sun"]["aligned"]
-        else None,
-        "relight_hdri_psnr": round(float(np.median(relight["hdri"]["raw"])), 3)
-        if relight["hdri"]["raw"]
-        else None,
-        "relight_hdri_psnr_aligned": round(float(np.median(relight["hdri"]["aligned"])), 3)
-        if relight["hdri"]["aligned"]
-        else None,
+        **{
+            f"relight_{group}_psnr{suffix}": _median(scores[kind])
+            for group, scores in relight.items()
+            for kind, suffix in (("raw", ""), ("aligned", "_aligned"))
+        },
         "relight_frames": {k: len(v["raw"]) for k, v in relight.items()},
         "normal_error_deg_mean": round(float(np.mean(normal_errors)), 3),
         "albedo_si_rmse": round(albedo_si_rmse, 4),

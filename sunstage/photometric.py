@@ -50,7 +50,7 @@ from renderer.geometry import (
     vertex_normals,
 )
 from renderer.interpolate import sample_texture
-from renderer.rasterize import rasterize
+from renderer.rasterize import rasterize, tile_count
 from renderer.shading import _SH_BAND, blinn_phong, sh9_basis, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.capture import MASK_SKIN, triangle_mask_values
@@ -156,6 +156,12 @@ def posed_vertices(model, params: CoarseParams) -> np.ndarray:
     return np.asarray(jax.jit(jax.vmap(lambda f: _posed_vertices(model, face, f)))(frames))
 
 
+def neutral_vertices(model, params: CoarseParams) -> np.ndarray:
+    """Return ``(V, 3)`` the fitted head (identity and scale) in the model frame, neutral."""
+    verts = model.vertices(params.face.identity, jnp.zeros(model.n_expression))
+    return np.asarray(jnp.exp(params.face.log_scale) * verts)
+
+
 @eqx.filter_jit
 def _raster_one(verts, faces, camera, max_tiles: int):
     pos_h, depth = camera.project(verts)
@@ -201,7 +207,6 @@ def gather_samples(
     rng = np.random.default_rng(seed)
     fields = {k: [] for k in ("color", "uv", "normal", "dp_du", "dp_dv", "view", "points")}
     region, weight = [], []
-    from renderer.rasterize import tile_count
 
     budget = 0
     for i, camera in enumerate(cameras):
@@ -686,9 +691,10 @@ def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exp
                          scale):  # fmt: skip
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure)
-    r = pred - samples.color
-    r2 = jnp.sum(r * r, axis=-1) / (scale * scale)
-    return jnp.sum(weight * jnp.log1p(r2)) * scale * scale, pred
+    r2 = jnp.sum((pred - samples.color) ** 2, axis=-1)
+    if scale is None:  # the weighted least squares a Gauss-Newton step minimises
+        return jnp.sum(weight * r2), pred
+    return jnp.sum(weight * jnp.log1p(r2 / (scale * scale))) * scale * scale, pred
 
 
 @eqx.filter_jit
@@ -720,7 +726,8 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
 
 
 def _cost(samples, normal, reflectance, lighting, visibility, exposure, weight, scale):
-    """Return the robust (Cauchy) cost as a float, and the prediction."""
+    """Return the robust (Cauchy, ``scale``) cost as a float, or with ``scale`` None the
+    weighted sum of squares; and the prediction."""
     cost, pred = _cost_and_prediction(samples, normal, reflectance, lighting, visibility,
                                       exposure, weight, scale)  # fmt: skip
     return float(cost), pred
@@ -881,7 +888,7 @@ def photometric_fit(
                 projected, moved = _project_jit(samples, normal, reflectance, direction,
                                                 visibility, exposure, robust, config)  # fmt: skip
                 after, _ = _cost(
-                    samples, normal, projected, moved, visibility, exposure, robust, 1e9
+                    samples, normal, projected, moved, visibility, exposure, robust, None
                 )
                 if after <= float(before):
                     lighting, reflectance = moved, projected
@@ -1026,8 +1033,9 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
 
 
 def fit_inputs(model, capture, params: CoarseParams, config: PhotometricConfig,
-               sections=("rotation", "arc")) -> tuple[FitInputs, list]:  # fmt: skip
-    """Return the photometric ``FitInputs`` of a capture and its coarse fit, and the frames.
+               sections=("rotation", "arc")) -> tuple[FitInputs, list, list]:  # fmt: skip
+    """Return the photometric ``FitInputs`` of a capture and its coarse fit, the frames and
+    their cameras (focal refinement applied).
 
     Frames are those the coarse fit used (same order); every ``holdout_every``-th is held
     out of the solves and scored.
@@ -1040,7 +1048,7 @@ def fit_inputs(model, capture, params: CoarseParams, config: PhotometricConfig,
         )
     cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
     inputs = inputs_from_geometry(model, posed_vertices(model, params), cameras, frames, config)
-    return inputs, frames
+    return inputs, frames, cameras
 
 
 def inputs_from_geometry(model, verts: np.ndarray, cameras: list, frames: list,

@@ -17,17 +17,18 @@ class FitRenderer:
 
     def __init__(self, model, reflectance: Reflectance, regions: tuple[str, ...], width: int,
                  height: int):  # fmt: skip
-        from sunstage.scene_io import region_map
+        from sunstage.scene_io import region_maps
         from sunstage.synth.jax_render import JaxHead
         from sunstage.synth.subject import Subject
 
         albedo = np.asarray(reflectance.albedo, np.float32)
         size = albedo.shape[0]
         displacement = np.asarray(reflectance.displacement, np.float32)
+        specular, shininess = region_maps(model, size, regions, np.asarray(reflectance.k_s),
+                                          np.asarray(reflectance.shininess))  # fmt: skip
         subject = Subject(
             identity=None, expression=None, offsets=None, albedo=albedo,
-            specular=region_map(model, np.asarray(reflectance.k_s), size, regions),
-            shininess=region_map(model, np.asarray(reflectance.shininess), size, regions),
+            specular=specular, shininess=shininess,
             displacement=displacement, skin_tone=0.5,
         )  # fmt: skip
         self.head = JaxHead(model, subject, width=width, height=height)

@@ -27,14 +27,17 @@ from sunstage.io import _atomic_write_bytes, write_json, write_npz, write_png, w
 from sunstage.photometric import Lighting, Reflectance, SceneFit
 
 
-def region_map(model, values: np.ndarray, size: int, names: tuple[str, ...]) -> np.ndarray:
-    """Return a ``(size, size)`` UV map painting each specular region's value (the last
-    region, ``skin``, everywhere else)."""
-    masks = np.asarray(model.region_uv_masks(size))
-    out = np.full((size, size), float(values[-1]), np.float32)
-    for r in range(len(names) - 2, -1, -1):
-        out[masks[list(model.region_names).index(names[r])]] = float(values[r])
-    return out
+def region_maps(model, size: int, names: tuple[str, ...], *values: np.ndarray) -> list:
+    """Return one ``(size, size)`` UV map per ``values`` array ``(R,)``, painting each
+    specular region's value (the last region, ``skin``, everywhere else)."""
+    masks = np.asarray(model.region_uv_masks(size))  # rasterized once for every map
+    maps = []
+    for per_region in values:
+        out = np.full((size, size), float(per_region[-1]), np.float32)
+        for r in range(len(names) - 2, -1, -1):
+            out[masks[list(model.region_names).index(names[r])]] = float(per_region[r])
+        maps.append(out)
+    return maps
 
 
 def uv_normal_map(model, verts: np.ndarray, displacement: np.ndarray) -> np.ndarray:
@@ -95,8 +98,7 @@ def write_obj(path: Path, verts: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
 
 
 def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray, *,
-               config_toml: str, frames: list, coarse_params, cameras: list,
-               extra: dict | None = None) -> dict:  # fmt: skip
+               config_toml: str, frames: list, coarse_params) -> dict:  # fmt: skip
     """Write every output of the photometric stage into ``directory``; return ``fit.json``."""
     import trimesh
 
@@ -104,15 +106,10 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
     refl = fit.reflectance
     albedo = np.asarray(refl.albedo, np.float32)
     size = albedo.shape[0]
-    displacement = np.asarray(refl.displacement, np.float32)
-    if displacement.shape[0] != size:
-        import cv2
-
-        displacement = cv2.resize(displacement, (size, size), interpolation=cv2.INTER_LINEAR)
+    displacement = np.asarray(refl.displacement, np.float32)  # same size as the albedo
     k_s = np.asarray(refl.k_s)
     shininess = np.asarray(refl.shininess)
-    specular = region_map(model, k_s, size, fit.regions)
-    shine = region_map(model, shininess, size, fit.regions)
+    specular, shine = region_maps(model, size, fit.regions, k_s, shininess)
     normal = uv_normal_map(model, neutral_verts, displacement)
     maps = directory / "maps"
     write_exr(maps / "albedo.exr", albedo)
@@ -199,8 +196,6 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
             "sky": "sky.exr", "cameras": "cameras.json", "arrays": "scene.npz",
         },
     }  # fmt: skip
-    if extra:
-        record.update(extra)
     write_json(directory / "fit.json", json.loads(json.dumps(record, default=float)))
     return record
 

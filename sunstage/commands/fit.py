@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -65,13 +66,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _photometric(capture, config, model, out: Path, restart: bool, console) -> int:
+    import dataclasses
+    import json
     import time
-
-    from rich.progress import Progress, SpinnerColumn, TimeElapsedColumn
 
     from sunstage.coarse import load_coarse_params
     from sunstage.config import to_toml
-    from sunstage.photometric import fit_inputs, photometric_fit
+    from sunstage.photometric import fit_inputs, neutral_vertices, photometric_fit
     from sunstage.scene_io import save_scene
 
     start = time.perf_counter()
@@ -79,52 +80,22 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     checkpoint = out / "photometric_checkpoint.npz"
     if restart:
         checkpoint.unlink(missing_ok=True)
-    with Progress(
-        SpinnerColumn(), "{task.description}", TimeElapsedColumn(), console=console,
-        transient=True,
-    ) as bar:  # fmt: skip
-        task = bar.add_task("photometric: gathering skin samples", total=None)
-        inputs, frames = fit_inputs(model, capture, params, config.photometric)
+    with _stage_progress(console, "photometric", "gathering skin samples", checkpoint) as progress:
+        inputs, frames, cameras = fit_inputs(model, capture, params, config.photometric)
         prepared = time.perf_counter() - start
-
-        def progress(name, step, cost):
-            if step is None:
-                console.print(f"photometric: {name}")
-            else:
-                bar.update(task, description=f"photometric: {name}, round {step}, cost {cost:.1f}")
-
-        try:
-            fit = photometric_fit(inputs, np.asarray(model.faces), config.photometric,
-                                  progress=progress, checkpoint=checkpoint)  # fmt: skip
-        except KeyboardInterrupt:
-            console.print(f"interrupted; run the same command again to resume from {checkpoint}")
-            raise
+        fit = photometric_fit(inputs, np.asarray(model.faces), config.photometric,
+                              progress=progress, checkpoint=checkpoint)  # fmt: skip
     timings = {"samples": round(prepared, 3), **fit.timings}
     coarse_metrics = out / "coarse" / "metrics.json"
     if coarse_metrics.exists():
-        import json
-
         coarse_seconds = json.loads(coarse_metrics.read_text()).get("seconds")
         if coarse_seconds is not None:
             timings["coarse"] = coarse_seconds
     timings["photometric_total"] = round(time.perf_counter() - start, 3)
     timings["total"] = round(timings["photometric_total"] + timings.get("coarse", 0.0), 3)
-    fit = type(fit)(fit.lighting, fit.reflectance, fit.exposure, fit.regions, fit.diagnostics,
-                    timings, fit.history)  # fmt: skip
-    import equinox as eqx
-    import jax.numpy as jnp
-
-    from sunstage.params import FrameParams
-    from sunstage.photometric import posed_vertices
-
-    neutral = eqx.tree_at(lambda p: p.frames, params, FrameParams(
-        jnp.zeros((1, 3)), jnp.zeros((1, 3)), jnp.zeros((1, model.n_expression))))  # fmt: skip
-    neutral_verts = posed_vertices(model, neutral)[0]
-    from sunstage.coarse import with_focal
-
-    cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
-    save_scene(out, fit, model, neutral_verts, config_toml=to_toml(config), frames=frames,
-               coarse_params=params, cameras=cameras)  # fmt: skip
+    fit = dataclasses.replace(fit, timings=timings)
+    save_scene(out, fit, model, neutral_vertices(model, params), config_toml=to_toml(config),
+               frames=frames, coarse_params=params)  # fmt: skip
     _previews(model, fit, inputs, frames, cameras, out / "previews.png")
     _report(fit, out / "report.md")
     checkpoint.unlink(missing_ok=True)
@@ -186,34 +157,43 @@ def _report(fit, path: Path) -> None:
     write_text(path, "\n".join(lines))
 
 
-def _coarse(capture, config, model, out: Path, restart: bool, console) -> int:
+@contextlib.contextmanager
+def _stage_progress(console, stage: str, description: str, checkpoint: Path):
+    """Show a spinner for a stage; yield the ``progress(name, step, cost)`` callback the
+    fits take (``step`` None: a message to print). An interrupt says how to resume."""
     from rich.progress import Progress, SpinnerColumn, TimeElapsedColumn
 
+    with Progress(
+        SpinnerColumn(), "{task.description}", TimeElapsedColumn(), console=console,
+        transient=True,
+    ) as bar:  # fmt: skip
+        task = bar.add_task(f"{stage}: {description}", total=None)
+
+        def progress(name, step, cost):
+            if step is None:
+                console.print(f"{stage}: {name}")
+            else:
+                bar.update(task, description=f"{stage}: {name}, step {step}, cost {cost:.1f}")
+
+        try:
+            yield progress
+        except KeyboardInterrupt:
+            console.print(f"interrupted; run the same command again to resume from {checkpoint}")
+            raise
+
+
+def _coarse(capture, config, model, out: Path, restart: bool, console) -> int:
     from sunstage.coarse import coarse_fit, observations_from_capture, save_coarse_fit
 
     observations, masks, frames = observations_from_capture(capture)
     checkpoint = out / "checkpoint.npz"
     if restart:
         checkpoint.unlink(missing_ok=True)
-    with Progress(
-        SpinnerColumn(), "{task.description}", TimeElapsedColumn(), console=console,
-        transient=True,
-    ) as bar:  # fmt: skip
-        task = bar.add_task(f"coarse fit of {len(frames)} frames", total=None)
-
-        def progress(name, step, cost):
-            if step is None:
-                console.print(name)
-            else:
-                bar.update(task, description=f"coarse: {name}, step {step}, cost {cost:.1f}")
-
-        try:
-            fit = coarse_fit(
-                model, observations, config, masks, checkpoint=checkpoint, progress=progress
-            )
-        except KeyboardInterrupt:
-            console.print(f"interrupted; run the same command again to resume from {checkpoint}")
-            raise
+    description = f"fit of {len(frames)} frames"
+    with _stage_progress(console, "coarse", description, checkpoint) as progress:
+        fit = coarse_fit(
+            model, observations, config, masks, checkpoint=checkpoint, progress=progress
+        )
     indices = [frame.index for frame in frames]
     save_coarse_fit(fit, out, frame_indices=indices)
     _contact_sheet(model, fit, observations, masks, frames, out / "overlay.png")
