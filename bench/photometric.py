@@ -85,14 +85,14 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     sun_error = float(angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]))
 
     verts = inputs.verts
-    renderer = FitRenderer(model, fit.reflectance, fit.regions, cameras[0].width, cameras[0].height)
+    renderer = FitRenderer(model, fit.reflectance, fit.regions)
     step = 1 if quick else 5
     train_psnr, normal_errors = [], []
     for i in range(0, len(frames), step):
         image = renderer.lit(cameras[i], verts[i], fit.lighting, float(fit.exposure[i]))
         mask = frames[i].mask() == 255
         train_psnr.append(_psnr(image, frames[i].image(), mask, align=False))
-        ours = renderer.head.gbuffer(cameras[i], verts[i])["normal"]
+        ours = renderer.normals(cameras[i], verts[i])
         true_normals = read_exr(capture_dir / truth["frames"][i]["normals"])
         valid = (
             mask
@@ -126,7 +126,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             env = read_exr(capture_dir / light.env_map) * light.env_scale
             sun_dir, sun_rgb, sky = env_as_sun_and_sky(env)
             group = "hdri"
-        image = renderer.frame(cameras[row], verts[row], sun_dir, sun_rgb, sky)
+        image, _ = renderer.render(cameras[row], verts[row], sun_dir, sun_rgb, sky)
         target = test.image()
         mask = test.mask() == 255 if test.mask() is not None else frames[row].mask() == 255
         relight[group]["raw"].append(_psnr(image, target, mask, align=False))

@@ -118,6 +118,47 @@ def importance_sample_env(
     return dirs[index], rgb[index] / (count * probability[index])[:, None]
 
 
+def env_light_split(
+    env: Float[Array, "H W 3"], count: int, grid: tuple[int, int] = (16, 32)
+) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"], Float[Array, "9 3"]]:
+    """Split a lat-long map into ``count`` directional lights and an SH9 remainder.
+
+    The map is cut into a ``grid`` of cells (``H`` and ``W`` multiples of it); the ``count``
+    cells with the most power become lights, each at its cell's power-weighted mean
+    direction (so a sun lands where it is, not at a cell centre) and carrying the cell's
+    whole irradiance ``sum L dw``. The other cells are the low-frequency remainder, returned
+    as SH9 radiance coefficients. Light plus remainder conserve the map's energy exactly;
+    the caller shadows the lights (each with its own shadow map) and not the remainder.
+
+    Returns ``(directions (N, 3), irradiance (N, 3), remainder_sh9 (9, 3))``, ``N = count``.
+    """
+    height, width = env.shape[:2]
+    rows, cols = grid
+    if height % rows or width % cols:
+        raise ValueError(f"environment map {height}x{width} is not a multiple of {rows}x{cols}")
+    if not 0 < count <= rows * cols:
+        raise ValueError(f"light count {count} must be in 1..{rows * cols} for a {grid} grid")
+    dirs, solid = env_directions(height, width)
+    rgb = env * solid[:, None, None]
+
+    def blocks(x):  # (H, W, C) -> (cells, pixels per cell, C)
+        c = x.shape[-1]
+        x = x.reshape(rows, height // rows, cols, width // cols, c).transpose(0, 2, 1, 3, 4)
+        return x.reshape(rows * cols, -1, c)
+
+    cell_rgb, cell_dirs = blocks(rgb), blocks(dirs)
+    power = jnp.sum(cell_rgb, axis=-1)  # (cells, pixels)
+    cell_power = jnp.sum(power, axis=-1)
+    # The epsilon gives a cell without power (a black sky) its pixels' mean direction.
+    mean = jnp.sum(cell_dirs * (power + 1e-12)[..., None], axis=1)
+    directions = mean / jnp.linalg.norm(mean, axis=-1, keepdims=True)
+    _, chosen = jax.lax.top_k(cell_power, count)
+    lit = jnp.zeros(rows * cols, bool).at[chosen].set(True)
+    rest = jnp.where(lit[:, None, None], 0.0, cell_rgb).reshape(-1, 3)
+    remainder = sh9_basis(cell_dirs.reshape(-1, 3)).T @ rest
+    return directions[chosen], jnp.sum(cell_rgb, axis=1)[chosen], remainder
+
+
 def lights_irradiance(
     normal: Float[Array, "... 3"],
     light_dirs: Float[Array, "N 3"],

@@ -10,7 +10,7 @@ from sunstage.errors import SunstageError
 
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
 # subcommand and sets ``func`` (taking the parsed namespace, returning an exit code).
-COMMAND_MODULES = ("demo", "fit", "model", "synth")
+COMMAND_MODULES = ("demo", "export", "fit", "model", "olat", "relight", "synth", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:

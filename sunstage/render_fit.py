@@ -1,59 +1,355 @@
-"""Rendering a fitted scene: full frames from the coarse geometry and the photometric fit.
+"""Rendering a fitted scene under any set of directional lights, each with its sun shadow.
 
-Used for previews, re-render scores and relighting test frames. The image model is the
-fit's own (Blinn-Phong sun with a soft shadow map, SH9 sky, displacement-mapped normals),
-evaluated by :class:`sunstage.synth.jax_render.JaxHead` on UV maps painted from the fit.
+Used for previews, re-render scores, relighting, OLAT sets and novel views. The image model
+is the fit's own: energy-normalised Blinn-Phong per light with a soft shadow map, an SH9
+sky (diffuse, unshadowed), displacement-mapped normals, UV albedo and per-region specular.
+Every light is shaded the same way, so an image lit by several lights is exactly the sum of
+the images lit by each (the OLAT check in the tests relies on it).
 """
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from renderer.antialias import antialias
+from renderer.geometry import (
+    displaced_normals,
+    displacement_gradient,
+    safe_normalize,
+    triangle_neighbors,
+    uv_tangents,
+    vertex_normals,
+)
+from renderer.interpolate import interpolate, sample_texture
+from renderer.rasterize import rasterize, tile_count
+from renderer.shading import blinn_phong, sh9_irradiance
+from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.photometric import Lighting, Reflectance
+
+# Shadow comparison of the photometric fit's defaults (PhotometricConfig), so that a render
+# matches what was fitted.
+SHADOW_SHARPNESS = 10000.0
+SHADOW_BIAS = 0.01
+# Lights shaded per call of the OLAT renderer: bounds memory at (chunk, H, W, 3).
+OLAT_CHUNK = 8
+
+
+class SceneAssets(eqx.Module):
+    """The arrays every render of one fit needs, passed to the jitted functions as an
+    argument (arrays a jitted closure captures are constants: slower to compile and run)."""
+
+    faces: Int[Array, "F 3"]
+    uv_faces: Int[Array, "F 3"]
+    uvs: Float[Array, "U 2"]
+    neighbors: Int[Array, "F 3"]
+    albedo: Float[Array, "T T 3"]
+    specular: Float[Array, "T T 2"]  # k_s and shininess per texel
+    displacement_grad: Float[Array, "T T 2"]
+
+
+class Render(eqx.Module):
+    """One rendered view: linear ``image (H, W, 3)`` on black and coverage ``alpha (H, W)``
+    (antialiased at silhouettes), ready to composite over any background."""
+
+    image: Float[Array, "H W 3"]
+    alpha: Float[Array, "H W"]
+
+
+def _surface(assets: SceneAssets, camera, verts, budget: int):
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(
+        pos_h, depth, assets.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
+    )
+    base = safe_normalize(interpolate(vertex_normals(verts, assets.faces), fragments, assets.faces))
+    uv = interpolate(assets.uvs, fragments, assets.uv_faces)
+    points = interpolate(verts, fragments, assets.faces)
+    dp_du, dp_dv = uv_tangents(verts, assets.faces, assets.uvs, assets.uv_faces)
+    normal = displaced_normals(
+        base,
+        interpolate(dp_du, fragments, assets.uv_faces),
+        interpolate(dp_dv, fragments, assets.uv_faces),
+        sample_texture(assets.displacement_grad, uv),
+    )
+    return fragments, pos_h, normal, uv, points
+
+
+def _light_radiance(
+    assets,
+    verts,
+    points,
+    normal,
+    view,
+    albedo,
+    maps,
+    direction,
+    rgb,
+    *,
+    shadow_budget,
+    shadow_resolution,
+):
+    """Return ``(radiance (H, W, 3), overflow)`` of one shadowed directional light."""
+    shadow = shadow_map(
+        verts,
+        assets.faces,
+        direction,
+        resolution=shadow_resolution,
+        neighbors=assets.neighbors,
+        cull_backfaces=True,
+        max_tiles=shadow_budget,
+    )
+    visibility = sun_visibility(points, shadow, sharpness=SHADOW_SHARPNESS, bias=SHADOW_BIAS)
+    shape = normal.shape
+    diffuse, specular = blinn_phong(
+        albedo,
+        maps[..., 0],
+        maps[..., 1],
+        normal,
+        view,
+        jnp.broadcast_to(direction[None, None, :], shape),
+        jnp.broadcast_to(rgb[None, None, :], shape),
+    )
+    return visibility[..., None] * (diffuse + specular), shadow.overflow
+
+
+def render_lights(
+    assets: SceneAssets,
+    camera,
+    verts: Float[Array, "V 3"],
+    directions: Float[Array, "L 3"],
+    rgb: Float[Array, "L 3"],
+    sky_sh: Float[Array, "9 3"],
+    *,
+    budget: int,
+    shadow_budget: int,
+    shadow_resolution: int,
+) -> tuple[Render, Array]:
+    """Return ``(Render, overflow)``: the head under ``L`` shadowed directional lights
+    (world directions toward each light, RGB irradiance) plus the SH9 sky ``sky_sh``."""
+    fragments, pos_h, normal, uv, points = _surface(assets, camera, verts, budget)
+    albedo = sample_texture(assets.albedo, uv)
+    maps = sample_texture(assets.specular, uv)
+    view = camera.view_directions(points)
+
+    def add(carry, light):
+        total, overflow = carry
+        radiance, light_overflow = _light_radiance(
+            assets,
+            verts,
+            points,
+            normal,
+            view,
+            albedo,
+            maps,
+            light[0],
+            light[1],
+            shadow_budget=shadow_budget,
+            shadow_resolution=shadow_resolution,
+        )
+        return (total + radiance, overflow | light_overflow), None
+
+    sky = albedo / math.pi * sh9_irradiance(sky_sh, normal)
+    (radiance, overflow), _ = jax.lax.scan(add, (sky, fragments.overflow), (directions, rgb))
+    return _finish(fragments, pos_h, assets, radiance), overflow
+
+
+def render_olat(
+    assets: SceneAssets,
+    camera,
+    verts: Float[Array, "V 3"],
+    directions: Float[Array, "L 3"],
+    *,
+    budget: int,
+    shadow_budget: int,
+    shadow_resolution: int,
+) -> tuple[Float[Array, "L H W 3"], Float[Array, "H W"], Array]:
+    """Return ``(images, alpha, overflow)``: one image per light of unit irradiance
+    ``(1, 1, 1)``, no sky. The surface is rasterized once for all of them."""
+    fragments, pos_h, normal, uv, points = _surface(assets, camera, verts, budget)
+    albedo = sample_texture(assets.albedo, uv)
+    maps = sample_texture(assets.specular, uv)
+    view = camera.view_directions(points)
+    white = jnp.ones(3, verts.dtype)
+
+    def one(direction):
+        radiance, overflow = _light_radiance(
+            assets,
+            verts,
+            points,
+            normal,
+            view,
+            albedo,
+            maps,
+            direction,
+            white,
+            shadow_budget=shadow_budget,
+            shadow_resolution=shadow_resolution,
+        )
+        return _finish(fragments, pos_h, assets, radiance).image, overflow
+
+    images, overflow = jax.lax.map(one, directions)
+    alpha = _finish(fragments, pos_h, assets, jnp.zeros_like(normal)).alpha
+    return images, alpha, fragments.overflow | jnp.any(overflow)
+
+
+def _max_shadow_need(verts, faces, directions, *, resolution):
+    need = jax.vmap(lambda d: shadow_tile_count(verts, faces, d, resolution=resolution))
+    return jnp.max(need(directions))
+
+
+def _covered_normals(assets, camera, verts, *, budget):
+    fragments, _, normal, _, _ = _surface(assets, camera, verts, budget)
+    return jnp.where(fragments.mask[..., None], normal, 0.0)
+
+
+def _finish(fragments, pos_h, assets, radiance) -> Render:
+    """Antialias the radiance and the coverage together (blending is linear in both)."""
+    covered = fragments.mask[..., None]
+    rgba = jnp.concatenate(
+        [jnp.where(covered, radiance, 0.0), covered.astype(radiance.dtype)], axis=-1
+    )
+    rgba = antialias(rgba, fragments, pos_h, assets.faces, assets.neighbors)
+    return Render(image=rgba[..., :3], alpha=jnp.clip(rgba[..., 3], 0.0, 1.0))
+
+
+_STATICS = ("budget", "shadow_budget", "shadow_resolution")
+_RENDER = jax.jit(render_lights, static_argnames=_STATICS)
+_OLAT = jax.jit(render_olat, static_argnames=_STATICS)
+_NORMALS = jax.jit(_covered_normals, static_argnames="budget")
+_SHADOW_NEED = jax.jit(_max_shadow_need, static_argnames="resolution")
+
+
+def _rounded_budget(need: int) -> int:
+    """Return a tile budget for ``need`` slots: 20% margin, rounded up to a quarter of a
+    power of two, so that nearby needs (other light directions) share a compilation."""
+    want = int(need * 1.2) + 256
+    quantum = max(256, (1 << (want.bit_length() - 1)) // 4)
+    return -(-want // quantum) * quantum
 
 
 class FitRenderer:
-    """Renders frames of one fit; call :meth:`frame` per camera and pose."""
+    """Renders one fit: jitted :func:`render_lights` / :func:`render_olat` with tile budgets
+    that grow as views need them. Inputs and outputs are NumPy."""
 
-    def __init__(self, model, reflectance: Reflectance, regions: tuple[str, ...], width: int,
-                 height: int):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        reflectance: Reflectance,
+        regions: tuple[str, ...],
+        *,
+        shadow_resolution: int = 512,
+    ):
         from sunstage.scene_io import region_maps
-        from sunstage.synth.jax_render import JaxHead
-        from sunstage.synth.subject import Subject
 
         albedo = np.asarray(reflectance.albedo, np.float32)
-        size = albedo.shape[0]
-        displacement = np.asarray(reflectance.displacement, np.float32)
-        specular, shininess = region_maps(model, size, regions, np.asarray(reflectance.k_s),
-                                          np.asarray(reflectance.shininess))  # fmt: skip
-        subject = Subject(
-            identity=None, expression=None, offsets=None, albedo=albedo,
-            specular=specular, shininess=shininess,
-            displacement=displacement, skin_tone=0.5,
-        )  # fmt: skip
-        self.head = JaxHead(model, subject, width=width, height=height)
+        specular, shininess = region_maps(
+            model,
+            albedo.shape[0],
+            regions,
+            np.asarray(reflectance.k_s),
+            np.asarray(reflectance.shininess),
+        )
+        self.assets = SceneAssets(
+            faces=jnp.asarray(model.faces),
+            uv_faces=jnp.asarray(model.uv_faces),
+            uvs=jnp.asarray(model.uvs, jnp.float32),
+            neighbors=jnp.asarray(triangle_neighbors(np.asarray(model.faces))),
+            albedo=jnp.asarray(albedo),
+            specular=jnp.asarray(np.stack([specular, shininess], -1), jnp.float32),
+            displacement_grad=displacement_gradient(
+                jnp.asarray(reflectance.displacement, jnp.float32)
+            ),
+        )
+        self.shadow_resolution = int(shadow_resolution)
+        self._budget = 0
+        self._shadow_budget = 0
+        # Shared jitted functions: renderers of the same fit (or any fit with the same mesh
+        # and texture sizes) reuse one another's compilations.
+        self._render = _RENDER
+        self._olat = _OLAT
+        self._normals = _NORMALS
+        self._shadow_need = _SHADOW_NEED
 
-    def frame(self, camera, verts: np.ndarray, sun_direction, sun_rgb, sky_sh,
-              exposure: float = 1.0) -> np.ndarray:  # fmt: skip
-        """Return the linear ``(H, W, 3)`` image (black background) of one frame."""
-        background = np.zeros((8, 16, 3), np.float32)
-        image, _ = self.head.shade(camera, verts, np.asarray(sun_direction, np.float32),
-                                   np.asarray(sun_rgb, np.float32),
-                                   np.asarray(sky_sh, np.float32), background)  # fmt: skip
+    def _budgets(self, camera, verts, directions) -> dict:
+        # Budgets only grow, in coarse steps, so a sequence of views compiles a few times.
+        pos_h, _ = camera.project(verts)
+        need = int(tile_count(pos_h, self.assets.faces, camera.resolution))
+        if need > self._budget:
+            self._budget = _rounded_budget(need)
+        if directions.shape[0]:
+            shadow_need = int(
+                jnp.max(
+                    self._shadow_need(
+                        verts, self.assets.faces, directions, resolution=self.shadow_resolution
+                    )
+                )
+            )
+            if shadow_need > self._shadow_budget:
+                self._shadow_budget = _rounded_budget(shadow_need)
+        return {
+            "budget": self._budget,
+            "shadow_budget": max(self._shadow_budget, 1),
+            "shadow_resolution": self.shadow_resolution,
+        }
+
+    def render(self, camera, verts, directions, rgb, sky_sh) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(image (H, W, 3), alpha (H, W))`` under lights ``(L, 3)`` and a sky."""
+        verts = jnp.asarray(verts, jnp.float32)
+        directions = jnp.asarray(directions, jnp.float32).reshape(-1, 3)
+        rgb = jnp.asarray(rgb, jnp.float32).reshape(-1, 3)
+        # Pad the lights to a power of two with black ones: one compilation serves every
+        # light count up to it (a black light costs a shadow map, so at most 2x).
+        count = directions.shape[0]
+        bucket = 1 << max(0, count - 1).bit_length()
+        fill = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], jnp.float32), (bucket - count, 3))
+        directions = jnp.concatenate([directions, fill])
+        rgb = jnp.concatenate([rgb, jnp.zeros((bucket - count, 3), jnp.float32)])
+        budgets = self._budgets(camera, verts, directions)
+        result, overflow = self._render(
+            self.assets, camera, verts, directions, rgb, jnp.asarray(sky_sh, jnp.float32), **budgets
+        )
+        assert not bool(overflow), "tile budget overflow"
+        return np.asarray(result.image), np.asarray(result.alpha)
+
+    def olat(self, camera, verts, directions, *, chunk: int = OLAT_CHUNK):
+        """Yield ``(start, images (C, H, W, 3))`` for chunks of the lights ``(L, 3)``, each
+        of unit irradiance; the last chunk is padded by repeating its final light and cut."""
+        verts = jnp.asarray(verts, jnp.float32)
+        directions = np.asarray(directions, np.float32).reshape(-1, 3)
+        budgets = self._budgets(camera, verts, jnp.asarray(directions))
+        for start in range(0, directions.shape[0], chunk):
+            block = directions[start : start + chunk]
+            count = block.shape[0]
+            padded = np.concatenate([block, np.repeat(block[-1:], chunk - count, 0)])
+            images, _, overflow = self._olat(
+                self.assets, camera, verts, jnp.asarray(padded), **budgets
+            )
+            assert not bool(overflow), "tile budget overflow"
+            yield start, np.asarray(images[:count])
+
+    def normals(self, camera, verts) -> np.ndarray:
+        """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""
+        verts = jnp.asarray(verts, jnp.float32)
+        budgets = self._budgets(camera, verts, jnp.zeros((0, 3)))
+        return np.asarray(self._normals(self.assets, camera, verts, budget=budgets["budget"]))
+
+    def lit(self, camera, verts, lighting: Lighting, exposure: float = 1.0) -> np.ndarray:
+        """Return the linear image (black background) under a fit's own ``Lighting``."""
+        image, _ = self.render(
+            camera, verts, lighting.sun_direction, lighting.sun_rgb, lighting.sky_sh
+        )
         return image * float(exposure)
-
-    def lit(self, camera, verts: np.ndarray, lighting: Lighting, exposure: float = 1.0):
-        """Return :meth:`frame` under a fit's own ``Lighting``."""
-        return self.frame(camera, verts, lighting.sun_direction, lighting.sun_rgb,
-                          lighting.sky_sh, exposure)  # fmt: skip
 
 
 def env_as_sun_and_sky(env: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(sun_direction, sun_rgb, sky_sh9)`` approximating a lat-long HDR map: its
     clipped-off brightest pixels (a captured sun and corona) as one shadowed directional
     light, the rest as SH9 radiance. A map without a sun gives ``sun_rgb`` near zero."""
-    import jax.numpy as jnp
-
     from renderer.shading import env_directions, sh9_from_env
     from sunstage.synth.sky import remove_sun
 

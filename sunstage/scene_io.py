@@ -153,7 +153,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
         head[:3, 3] = translation[i]
         intr = frame.intrinsics
         camera_records.append({
-            "frame": frame.index, "file_path": frame.file_path,
+            "frame": frame.index, "file_path": frame.file_path, "mask_path": frame.mask_path,
             "transform_matrix": np.asarray(frame.camera_to_world).tolist(),
             "fl_x": intr.fx * focal, "fl_y": intr.fy * focal, "cx": intr.cx, "cy": intr.cy,
             "w": intr.width, "h": intr.height,
@@ -171,6 +171,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
     })  # fmt: skip
     record = {
         "format_version": 1,
+        "capture": str(Path(frames[0].root).resolve()) if frames else None,
         "lighting": {
             "sun_direction": np.asarray(fit.lighting.sun_direction).round(6).tolist(),
             "sun_rgb": np.asarray(fit.lighting.sun_rgb).round(6).tolist(),

@@ -118,8 +118,7 @@ def _previews(model, fit, inputs, frames, cameras, path: Path) -> None:
     from sunstage.contact_sheet import write_sheet
     from sunstage.render_fit import FitRenderer
 
-    renderer = FitRenderer(model, fit.reflectance, fit.regions, cameras[0].width,
-                           cameras[0].height)  # fmt: skip
+    renderer = FitRenderer(model, fit.reflectance, fit.regions)
     rows = np.unique(np.linspace(0, len(frames) - 1, min(PREVIEW_FRAMES, len(frames))).round())
     tiles, labels = [], []
     for row in rows.astype(int):

@@ -1,0 +1,335 @@
+"""Light-stage outputs of a fit: OLAT, relighting, sun position and colour, views, exports.
+
+The fit is a synthetic capture's ground truth written as a fit directory
+(:func:`sunstage.truth_fit.write_truth_fit`): every command reads it exactly as it reads
+the output of ``sunstage fit``, and it costs seconds instead of a fit.
+"""
+
+import datetime as dt
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from sunstage import lightstage
+from sunstage.capture import read_exr, read_linear_rgb, write_exr
+from sunstage.cli import main
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def fit_dir(tmp_path_factory):
+    from morphable import load_builtin
+    from sunstage.synth.generate import config_for, synthesize
+    from sunstage.truth_fit import write_truth_fit
+
+    model = load_builtin()
+    root = tmp_path_factory.mktemp("lightstage")
+    config = config_for(
+        "tiny",
+        renderer="sunstage",
+        frames=6,
+        size=SIZE,
+        texture_size=128,
+        olat=0,
+        other_suns=0,
+        other_skies=0,
+        views=0,
+        noise=0.0,
+    )
+    synthesize(config, root / "capture", model=model)
+    return write_truth_fit(root / "capture", root / "fit", model=model)
+
+
+def _smooth_sky(height=64):
+    """A sky without a sun: a blue gradient and a broad bright lobe."""
+    from renderer.shading import env_directions
+
+    dirs = np.asarray(env_directions(height, 2 * height)[0])
+    lobe = np.exp(-8.0 * (1.0 - dirs @ np.array([0.6, 0.5, 0.62]) / 0.9899))[..., None]
+    sky = (0.5 + 0.5 * np.clip(dirs[..., 1:2], 0, 1)) * np.array([0.6, 0.8, 1.0]) + 2.0 * lobe
+    return sky.astype(np.float32)
+
+
+def test_truth_fit_re_renders_its_capture(fit_dir, tmp_path):
+    """The fit directory holds the true scene: a re-render matches the training frame."""
+    out = tmp_path / "own.exr"
+    assert main(["relight", str(fit_dir), "--out", str(out), "--background", "frame"]) == 0
+    frame = read_linear_rgb(fit_dir.parent / "capture" / "frames" / "0000.png")
+    mask = cv2.imread(str(fit_dir.parent / "capture" / "masks" / "0000.png"), 0) == 255
+    error = np.abs(np.clip(read_exr(out), 0, 1) - frame)[mask]  # frames are 8-bit, clipped
+    # Most skin pixels agree closely; highlights differ where the fit's per-region k_s
+    # replaces the truth's per-texel map.
+    assert np.median(error) < 0.01 and np.percentile(error, 90) < 0.05, np.median(error)
+
+
+def test_olat_combination_equals_the_direct_environment_render(fit_dir, tmp_path):
+    """Relighting by the 331-light OLAT set, each light weighted by the map integrated over
+    its cell, matches rendering the map directly (every cell of a 16 x 32 grid a shadowed
+    light) within 1% on the head."""
+    import jax.numpy as jnp
+
+    from renderer.shading import env_light_split
+    from sunstage.render_fit import FitRenderer
+
+    sky = _smooth_sky()
+    write_exr(tmp_path / "sky.exr", sky)
+    out = tmp_path / "olat"
+    assert (
+        main(
+            [
+                "olat",
+                str(fit_dir),
+                "--out",
+                str(out),
+                "--shadow-resolution",
+                "256",
+                "--envmap",
+                str(tmp_path / "sky.exr"),
+            ]
+        )
+        == 0
+    )
+    record = json.loads((out / "directions.json").read_text())
+    assert len(record["directions"]) == lightstage.LIGHT_STAGE_COUNT == 331
+    assert abs(sum(record["solid_angle_sr"]) - 4 * np.pi) < 1e-3
+    assert len(list((out / "olat").glob("*.exr"))) == 331 and (out / "contact_sheet.png").exists()
+    combined = read_exr(out / "relit.exr")
+
+    scene = lightstage.load_fit(fit_dir)
+    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=256)
+    dirs, rgb, remainder = env_light_split(jnp.asarray(sky), 512, (16, 32))
+    assert float(jnp.abs(remainder).max()) == 0.0
+    direct, alpha = renderer.render(scene.cameras[0], scene.verts[0], dirs, rgb, np.zeros((9, 3)))
+    direct = direct * float(scene.exposure[0])
+    head = alpha > 0.99
+    relative = np.linalg.norm((combined - direct)[head]) / np.linalg.norm(direct[head])
+    # Measured 0.8%: the two are different quadratures of the same sky (331 cells, 512).
+    assert relative <= 0.01, relative
+    # Each OLAT image is one light: the head is lit on the side facing it.
+    first = read_exr(out / "olat" / "0000.exr")  # light 0 is the top of the sphere
+    assert first[head].mean() > 0
+
+
+@pytest.mark.parametrize(
+    ("when", "latitude", "longitude", "elevation", "azimuth"),
+    [
+        # NREL SPA report (Reda and Andreas 2004), Appendix A.5: apparent zenith 50.11162.
+        (
+            dt.datetime(2003, 10, 17, 12, 30, 30, tzinfo=dt.timezone(dt.timedelta(hours=-7))),
+            39.742476,
+            -105.1786,
+            90 - 50.11162,
+            194.34024,
+        ),
+        # NOAA, Greenwich 2024-06-20: solar noon 12:02 UTC (the sun due south at
+        # 90 - 51.4779 + 23.4386 degrees declination, plus 0.01 refraction).
+        (dt.datetime(2024, 6, 20, 12, 2, tzinfo=dt.UTC), 51.4779, 0.0, 61.97, 180.0),
+        # NOAA, same day: sunrise 03:43 and sunset 20:21 UTC, when the apparent elevation
+        # of the sun's centre is -0.833 degrees (the upper limb on the horizon).
+        (dt.datetime(2024, 6, 20, 3, 43, tzinfo=dt.UTC), 51.4779, 0.0, -0.833, None),
+        (dt.datetime(2024, 6, 20, 20, 21, tzinfo=dt.UTC), 51.4779, 0.0, -0.833, None),
+    ],
+)
+def test_solar_position_matches_published_values(when, latitude, longitude, elevation, azimuth):
+    got_elevation, got_azimuth = lightstage.solar_position(when, latitude, longitude)
+    assert abs(got_elevation - elevation) < 0.5
+    if azimuth is not None:
+        assert abs(got_azimuth - azimuth) < 0.5
+
+
+def test_sun_direction_convention_round_trips():
+    east = lightstage.sun_direction(0.0, 90.0)
+    np.testing.assert_allclose(east, [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(lightstage.sun_direction(0.0, 0.0), [0, 0, -1], atol=1e-6)
+    elevation, azimuth = lightstage.elevation_azimuth(
+        lightstage.sun_direction(33.0, 250.0, 40.0), 40.0
+    )
+    assert abs(elevation - 33.0) < 1e-4 and abs(azimuth - 250.0) < 1e-4
+
+
+def test_colour_temperatures():
+    white = lightstage.kelvin_rgb(6500)
+    assert white.max() / white.min() < 1.1
+    warm = lightstage.kelvin_rgb(3000)
+    assert warm[0] > warm[1] > warm[2] and warm[0] / warm[2] > 2.0
+    cool = lightstage.kelvin_rgb(10000)
+    assert cool[2] > cool[0]
+    for kelvin in (2000, 3000, 6500, 10000):
+        assert (
+            abs(float(np.dot([0.2126, 0.7152, 0.0722], lightstage.kelvin_rgb(kelvin))) - 1) < 1e-5
+        )
+    with pytest.raises(lightstage.SunstageError):
+        lightstage.kelvin_rgb(500)
+
+
+def test_soften_zero_is_the_hard_sun_and_a_wider_sun_softens_the_shadows(fit_dir, tmp_path):
+    base = ["relight", str(fit_dir), "--no-sky", "--sun-elevation", "15", "--sun-azimuth", "100"]
+    renders = {}
+    for name, extra in {"plain": [], "zero": ["--soften", "0"], "wide": ["--soften", "12"]}.items():
+        out = tmp_path / f"{name}.exr"
+        assert main(base + extra + ["--out", str(out)]) == 0
+        renders[name] = read_exr(out)
+    np.testing.assert_array_equal(renders["zero"], renders["plain"])
+    assert not np.allclose(renders["wide"], renders["plain"])
+    # Softening only moves light around: the head's total brightness changes little, and the
+    # shadow edges (large horizontal brightness steps) get gentler.
+    total = renders["plain"].sum()
+    assert abs(renders["wide"].sum() - total) / total < 0.1
+
+    def steepest(image):
+        grey = image.mean(-1)
+        return np.percentile(np.abs(np.diff(grey, axis=1)), 99.5)
+
+    assert steepest(renders["wide"]) < steepest(renders["plain"])
+
+
+def test_relight_options_change_the_image_as_asked(fit_dir, tmp_path):
+    def render(*options, suffix=".exr"):
+        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}{suffix}"
+        assert main(["relight", str(fit_dir), "--out", str(out), *options]) == 0
+        return read_exr(out) if suffix == ".exr" else read_linear_rgb(out)
+
+    own = render()
+    warm = render("--kelvin", "3000")
+    assert warm[..., 0].sum() / warm[..., 2].sum() > own[..., 0].sum() / own[..., 2].sum()
+    dark = render("--no-sun", "--no-sky")
+    assert dark.max() == 0.0
+    added = render("--no-sun", "--no-sky", "--add-light", "0,0,1,2,2,2")
+    assert added.max() > 0.0
+    shiny = render("--ks-scale", "3")
+    assert shiny.max() > own.max()
+    # A paint with alpha 1 replaces the albedo: a green head.
+    paint = np.zeros((16, 16, 4), np.uint8)
+    paint[..., 1] = 255
+    paint[..., 3] = 255
+    cv2.imwrite(str(tmp_path / "paint.png"), paint)
+    green = render("--albedo-paint", str(tmp_path / "paint.png"), "--no-sun")
+    head = green.sum(-1) > 0
+    assert (green[head][:, 1] > 5 * green[head][:, 0]).mean() > 0.9
+    # Time of day: Berkeley at 17:30 on the June solstice puts the sun low in the west.
+    evening = render(
+        "--time-of-day",
+        "17:30",
+        "--date",
+        "2026-06-21",
+        "--lat",
+        "37.87",
+        "--lon",
+        "-122.27",
+        "--utc-offset",
+        "-7",
+    )
+    assert not np.allclose(evening, own)
+    # A map, turned, and seen behind the head.
+    sky = _smooth_sky(32)
+    write_exr(tmp_path / "small.exr", sky)
+    lit = render(
+        "--envmap", str(tmp_path / "small.exr"), "--env-lights", "16", "--background", "env"
+    )
+    assert np.all(lit > 0)  # the map fills the background
+    turned = render("--envmap", str(tmp_path / "small.exr"), "--env-lights", "16", "--rotate", "90")
+    assert not np.allclose(turned, lit)
+
+
+def test_sun_orbit_video_and_novel_views(fit_dir, tmp_path):
+    video = tmp_path / "orbit.mp4"
+    assert main(["relight", str(fit_dir), "--sun-orbit", "6", "--out", str(video)]) == 0
+    assert _video_frames(video) == 6
+
+    views = tmp_path / "views"
+    assert (
+        main(
+            [
+                "view",
+                str(fit_dir),
+                "--orbit",
+                "--views",
+                "8",
+                "--out",
+                str(tmp_path / "turn.mp4"),
+                "--frames-dir",
+                str(views),
+            ]
+        )
+        == 0
+    )
+    assert _video_frames(tmp_path / "turn.mp4") == 8
+    first = read_linear_rgb(views / "0000.png")
+    own = tmp_path / "own.png"
+    assert main(["relight", str(fit_dir), "--out", str(own)]) == 0
+    np.testing.assert_allclose(first, read_linear_rgb(own), atol=2e-3)  # orbit starts at frame
+
+    dolly = tmp_path / "dolly"
+    assert (
+        main(
+            [
+                "view",
+                str(fit_dir),
+                "--dolly-zoom",
+                "--views",
+                "5",
+                "--out",
+                str(tmp_path / "dolly.mp4"),
+                "--frames-dir",
+                str(dolly),
+            ]
+        )
+        == 0
+    )
+    areas = [(read_linear_rgb(p).sum(-1) > 0).sum() for p in sorted(dolly.glob("*.png"))]
+    assert max(areas) / min(areas) < 1.25  # the face keeps its size...
+    near, far = read_linear_rgb(dolly / "0000.png"), read_linear_rgb(dolly / "0004.png")
+    assert np.abs(near - far).mean() > 0.005  # ...while the perspective changes
+
+
+def test_panorama_background_is_the_capture_behind_the_head(fit_dir, tmp_path):
+    scene = lightstage.load_fit(fit_dir)
+    pano, seen = lightstage.panorama(scene, size=64)
+    assert pano.shape == (64, 128, 3) and 0.02 < seen.mean() < 0.9
+    # Seen from a training camera, the panorama reproduces that frame's background.
+    frame = read_linear_rgb(fit_dir.parent / "capture" / "frames" / "0000.png")
+    mask = cv2.imread(str(fit_dir.parent / "capture" / "masks" / "0000.png"), 0) == 0
+    background = lightstage.env_background(pano, scene.cameras[0])
+    assert np.abs(background - frame)[mask].mean() < 0.05
+
+
+def test_export_writes_glb_obj_and_exr(fit_dir, tmp_path):
+    import trimesh
+
+    assert main(["export", str(fit_dir), "--out", str(tmp_path)]) == 0
+    scene = trimesh.load(tmp_path / "head.glb")
+    mesh = next(iter(scene.geometry.values()))
+    obj = trimesh.load(fit_dir / "mesh" / "head.obj", process=False)
+    assert len(mesh.faces) == len(obj.faces)
+    assert mesh.visual.uv.shape == (len(mesh.vertices), 2)
+    assert mesh.visual.material.baseColorTexture is not None
+    assert (tmp_path / "obj" / "head.obj").exists() and (tmp_path / "obj" / "head.mtl").exists()
+    assert (tmp_path / "maps" / "albedo.exr").exists()
+
+
+def test_bad_requests_are_clear_errors(fit_dir, tmp_path, capsys):
+    assert main(["relight", str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert "no fit.json" in capsys.readouterr().err
+    assert main(["relight", str(fit_dir), "--frame", "999", "--out", str(tmp_path / "x.png")]) == 2
+    assert "frame 999 is not in this fit" in capsys.readouterr().err
+    assert main(["relight", str(fit_dir), "--out", str(tmp_path / "x.gif")]) == 2
+    assert ".png or .exr" in capsys.readouterr().err
+    assert main(["olat", str(fit_dir), "--directions", "fibonacci:x", "--out", str(tmp_path)]) == 2
+    assert "fibonacci:N" in capsys.readouterr().err
+    assert (
+        main(["relight", str(fit_dir), "--time-of-day", "12:00", "--out", str(tmp_path / "x.png")])
+        == 2
+    )
+    assert "--lat and --lon" in capsys.readouterr().err
+
+
+def _video_frames(path) -> int:
+    capture = cv2.VideoCapture(str(path))
+    count = 0
+    while capture.read()[0]:
+        count += 1
+    capture.release()
+    return count
