@@ -204,7 +204,7 @@ def _max_shadow_need(verts, faces, directions, *, resolution):
 
 def _covered_normals(assets, camera, verts, *, budget):
     fragments, _, normal, _, _ = _surface(assets, camera, verts, budget)
-    return jnp.where(fragments.mask[..., None], normal, 0.0)
+    return jnp.where(fragments.mask[..., None], normal, 0.0), fragments.overflow
 
 
 def _finish(fragments, pos_h, assets, radiance) -> Render:
@@ -242,7 +242,7 @@ class FitRenderer:
         reflectance: Reflectance,
         regions: tuple[str, ...],
         *,
-        shadow_resolution: int = 512,
+        shadow_resolution: int | None = None,
     ):
         from sunstage.scene_io import region_maps
 
@@ -265,9 +265,9 @@ class FitRenderer:
                 jnp.asarray(reflectance.displacement, jnp.float32)
             ),
         )
-        self.shadow_resolution = int(shadow_resolution)
+        self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
         self._budget = 0
-        self._shadow_budget = 0
+        self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution
         # Shared jitted functions: renderers of the same fit (or any fit with the same mesh
         # and texture sizes) reuse one another's compilations.
         self._render = _RENDER
@@ -275,45 +275,66 @@ class FitRenderer:
         self._normals = _NORMALS
         self._shadow_need = _SHADOW_NEED
 
-    def _budgets(self, camera, verts, directions) -> dict:
+    def shadow_resolution_for(self, camera) -> int:
+        """Return the shadow-map side for a view: the renderer's, or by default 256 up to
+        256-pixel views and 512 above (a texel stays about a pixel of the face)."""
+        if self.shadow_resolution:
+            return self.shadow_resolution
+        return 256 if max(camera.width, camera.height) <= 256 else 512
+
+    def _budgets(self, camera, verts, directions, resolution: int) -> dict:
         # Budgets only grow, in coarse steps, so a sequence of views compiles a few times.
         pos_h, _ = camera.project(verts)
         need = int(tile_count(pos_h, self.assets.faces, camera.resolution))
-        if need > self._budget:
-            self._budget = _rounded_budget(need)
-        if directions.shape[0]:
-            shadow_need = int(
-                jnp.max(
-                    self._shadow_need(
-                        verts, self.assets.faces, directions, resolution=self.shadow_resolution
-                    )
-                )
-            )
-            if shadow_need > self._shadow_budget:
-                self._shadow_budget = _rounded_budget(shadow_need)
+        self._budget = max(self._budget, _rounded_budget(need))
+        shadow_need = int(
+            self._shadow_need(verts, self.assets.faces, directions, resolution=resolution)
+        )
+        known = self._shadow_budget.get(resolution, 0)
+        self._shadow_budget[resolution] = max(known, _rounded_budget(shadow_need))
+        return self._known(resolution)
+
+    def _known(self, resolution: int) -> dict | None:
+        if not self._budget or resolution not in self._shadow_budget:
+            return None
         return {
             "budget": self._budget,
-            "shadow_budget": max(self._shadow_budget, 1),
-            "shadow_resolution": self.shadow_resolution,
+            "shadow_budget": self._shadow_budget[resolution],
+            "shadow_resolution": resolution,
         }
 
-    def render(self, camera, verts, directions, rgb, sky_sh) -> tuple[np.ndarray, np.ndarray]:
-        """Return ``(image (H, W, 3), alpha (H, W))`` under lights ``(L, 3)`` and a sky."""
-        verts = jnp.asarray(verts, jnp.float32)
-        directions = jnp.asarray(directions, jnp.float32).reshape(-1, 3)
-        rgb = jnp.asarray(rgb, jnp.float32).reshape(-1, 3)
+    def _call(self, function, camera, verts, directions, *args, resolution: int):
+        """Run a jitted render with the budgets so far; only when it reports an overflow
+        (a view or light that needs more tile slots) are the needs measured and it reruns."""
+        budgets = self._known(resolution) or self._budgets(camera, verts, directions, resolution)
+        out = function(self.assets, camera, verts, directions, *args, **budgets)
+        if bool(out[-1]):
+            budgets = self._budgets(camera, verts, directions, resolution)
+            out = function(self.assets, camera, verts, directions, *args, **budgets)
+            if bool(out[-1]):
+                raise RuntimeError("rasterizer tile budget overflow after re-measuring")
+        return out
+
+    def render(self, camera, verts, directions, rgb, sky_sh, *, shadow_resolution=None):
+        """Return ``(image (H, W, 3), alpha (H, W))`` under lights ``(L, 3)`` (world
+        directions toward them, RGB irradiance) and an SH9 sky ``(9, 3)``, all NumPy."""
+        directions = np.asarray(directions, np.float32).reshape(-1, 3)
+        rgb = np.asarray(rgb, np.float32).reshape(-1, 3)
         # Pad the lights to a power of two with black ones: one compilation serves every
         # light count up to it (a black light costs a shadow map, so at most 2x).
         count = directions.shape[0]
-        bucket = 1 << max(0, count - 1).bit_length()
-        fill = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], jnp.float32), (bucket - count, 3))
-        directions = jnp.concatenate([directions, fill])
-        rgb = jnp.concatenate([rgb, jnp.zeros((bucket - count, 3), jnp.float32)])
-        budgets = self._budgets(camera, verts, directions)
-        result, overflow = self._render(
-            self.assets, camera, verts, directions, rgb, jnp.asarray(sky_sh, jnp.float32), **budgets
+        pad = (1 << max(0, count - 1).bit_length()) - count
+        directions = np.concatenate([directions, np.tile([[0.0, 1.0, 0.0]], (pad, 1))])
+        rgb = np.concatenate([rgb, np.zeros((pad, 3))])
+        result, _ = self._call(
+            self._render,
+            camera,
+            jnp.asarray(verts, jnp.float32),
+            jnp.asarray(directions, jnp.float32),
+            jnp.asarray(rgb, jnp.float32),
+            jnp.asarray(sky_sh, jnp.float32),
+            resolution=shadow_resolution or self.shadow_resolution_for(camera),
         )
-        assert not bool(overflow), "tile budget overflow"
         return np.asarray(result.image), np.asarray(result.alpha)
 
     def olat(self, camera, verts, directions, *, chunk: int = OLAT_CHUNK):
@@ -321,22 +342,25 @@ class FitRenderer:
         of unit irradiance; the last chunk is padded by repeating its final light and cut."""
         verts = jnp.asarray(verts, jnp.float32)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
-        budgets = self._budgets(camera, verts, jnp.asarray(directions))
+        resolution = self.shadow_resolution_for(camera)
+        self._budgets(camera, verts, jnp.asarray(directions), resolution)  # all the lights
         for start in range(0, directions.shape[0], chunk):
             block = directions[start : start + chunk]
             count = block.shape[0]
             padded = np.concatenate([block, np.repeat(block[-1:], chunk - count, 0)])
-            images, _, overflow = self._olat(
-                self.assets, camera, verts, jnp.asarray(padded), **budgets
+            images, _, _ = self._call(
+                self._olat, camera, verts, jnp.asarray(padded), resolution=resolution
             )
-            assert not bool(overflow), "tile budget overflow"
             yield start, np.asarray(images[:count])
 
     def normals(self, camera, verts) -> np.ndarray:
         """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""
         verts = jnp.asarray(verts, jnp.float32)
-        budgets = self._budgets(camera, verts, jnp.zeros((0, 3)))
-        return np.asarray(self._normals(self.assets, camera, verts, budget=budgets["budget"]))
+        pos_h, _ = camera.project(verts)
+        budget = _rounded_budget(int(tile_count(pos_h, self.assets.faces, camera.resolution)))
+        normal, overflow = self._normals(self.assets, camera, verts, budget=budget)
+        assert not bool(overflow)
+        return np.asarray(normal)
 
     def lit(self, camera, verts, lighting: Lighting, exposure: float = 1.0) -> np.ndarray:
         """Return the linear image (black background) under a fit's own ``Lighting``."""

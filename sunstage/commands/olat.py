@@ -26,7 +26,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--frame", type=int, help="capture frame index (default: the first)")
     parser.add_argument("--size", type=int, help="output width in pixels (default: the frame's)")
-    parser.add_argument("--shadow-resolution", type=int, default=512, help="shadow map side")
+    parser.add_argument(
+        "--shadow-resolution",
+        type=int,
+        help="shadow map side (default 256 up to 256-pixel views, else 512)",
+    )
     parser.add_argument("--envmap", type=Path, help="also relight with this map from the set")
     parser.add_argument("--rotate", type=float, default=0.0, help="turn the map (degrees)")
     parser.set_defaults(func=run)

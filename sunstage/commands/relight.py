@@ -118,7 +118,17 @@ def add_view_arguments(parser) -> None:
     parser.add_argument(
         "--capture", type=Path, help="capture directory (default: the one the fit records)"
     )
-    parser.add_argument("--shadow-resolution", type=int, default=512, help="shadow map side")
+    parser.add_argument(
+        "--shadow-resolution",
+        type=int,
+        help="sun shadow map side (default 256 up to 256-pixel views, else 512)",
+    )
+    parser.add_argument(
+        "--env-shadow-resolution",
+        type=int,
+        default=256,
+        help="shadow map side for each --envmap light (default 256)",
+    )
 
 
 def _vector(n: int):
@@ -150,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     row = scene.frame(args.frame) if args.frame is not None else 0
     camera = lightstage.resized(scene.cameras[row], args.size)
     lights = lighting_from_args(scene, args, console)
-    renderer = renderer_for(scene, args)
+    renderer = renderer_for(scene)
     background = background_for(scene, args, camera, row, lights.get("env"))
     verts = scene.verts[row]
     exposure = float(scene.exposure[row])
@@ -192,12 +202,10 @@ def load_scene_for(args):
     return scene
 
 
-def renderer_for(scene, args):
+def renderer_for(scene):
     from sunstage.render_fit import FitRenderer
 
-    return FitRenderer(
-        scene.model, scene.reflectance, scene.regions, shadow_resolution=args.shadow_resolution
-    )
+    return FitRenderer(scene.model, scene.reflectance, scene.regions)
 
 
 def edited(scene, args):
@@ -301,11 +309,12 @@ def lighting_from_args(scene, args, console) -> dict:
         if norm < 1e-9:
             raise SunstageError("--add-light direction must not be zero")
         extra.append((light[:3] / norm, light[3:]))
+    env_lights = None
     if env is not None:
         env_dirs, env_rgb, remainder = lightstage.env_lights(env, args.env_lights)
-        extra += list(zip(env_dirs, env_rgb, strict=True))
+        env_lights = (env_dirs, env_rgb)
         sky = sky + remainder
-    return {"sun": sun, "extra": extra, "sky": sky, "env": env}
+    return {"sun": sun, "extra": extra, "sky": sky, "env": env, "env_lights": env_lights}
 
 
 def _local_time(args) -> dt.datetime:
@@ -338,9 +347,32 @@ def light_arrays(lights: dict, soften: float = 0.0, samples: int = 16):
     return np.concatenate(dirs), np.concatenate(rgbs), lights["sky"]
 
 
-def _render(renderer, camera, verts, lights, args) -> tuple[np.ndarray, np.ndarray]:
-    dirs, rgb, sky = light_arrays(lights, args.soften, args.soften_samples)
-    return _Rendered(*renderer.render(camera, verts, dirs, rgb, sky))
+def render_lighting(
+    renderer, camera, verts, lights: dict, args, soften: float = 0.0, samples: int = 16
+):
+    """Return ``(image, alpha)`` of a lighting dict: the sun (spread over ``soften``
+    degrees) and extra lights with ``--shadow-resolution`` maps, the map's lights with
+    ``--env-shadow-resolution`` ones (renders add: each light is shaded on its own)."""
+    dirs, rgb, sky = light_arrays(lights, soften, samples)
+    image, alpha = renderer.render(
+        camera, verts, dirs, rgb, sky, shadow_resolution=args.shadow_resolution
+    )
+    if lights.get("env_lights") is not None:
+        env_image, _ = renderer.render(
+            camera,
+            verts,
+            *lights["env_lights"],
+            np.zeros((9, 3)),
+            shadow_resolution=args.env_shadow_resolution,
+        )
+        image = image + env_image
+    return image, alpha
+
+
+def _render(renderer, camera, verts, lights, args) -> _Rendered:
+    return _Rendered(
+        *render_lighting(renderer, camera, verts, lights, args, args.soften, args.soften_samples)
+    )
 
 
 class _Rendered:

@@ -52,7 +52,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="light (and with --background env, show) this map instead of the fit's sun and sky",
     )
     parser.add_argument("--capture", type=Path, help="capture directory (default: the fit's)")
-    parser.add_argument("--shadow-resolution", type=int, default=512, help="shadow map side")
+    parser.add_argument(
+        "--shadow-resolution",
+        type=int,
+        help="sun shadow map side (default 256 up to 256-pixel views, else 512)",
+    )
+    parser.add_argument(
+        "--env-shadow-resolution",
+        type=int,
+        default=256,
+        help="shadow map side for each --envmap light (default 256)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -106,8 +116,7 @@ def run(args: argparse.Namespace) -> int:
         north=0.0,
     )
     lights = relight.lighting_from_args(scene, options, console)
-    dirs, rgb, sky = relight.light_arrays(lights)
-    renderer = relight.renderer_for(scene, args)
+    renderer = relight.renderer_for(scene)
     pano = None
     if args.background == "panorama":
         pano, _ = lightstage.panorama(scene)
@@ -120,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     for k, view_camera in enumerate(
         track(cameras, description="views", console=console, transient=True)
     ):
-        image, alpha = renderer.render(view_camera, verts, dirs, rgb, sky)
+        image, alpha = relight.render_lighting(renderer, view_camera, verts, lights, args)
         background = None if pano is None else lightstage.env_background(pano, view_camera)
         srgb = linear_to_srgb(
             np.clip(lightstage.composite(image * exposure, alpha, background), 0, 1)
