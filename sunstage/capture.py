@@ -371,7 +371,9 @@ def write_exr(path: Path, pixels: np.ndarray, *, half: bool = False) -> None:
     try:
         with OpenEXR.File(header, {name: array}) as file:
             file.write(temporary)
-        os.replace(temporary, path)
+        from sunstage.io import publish
+
+        publish(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise

@@ -533,8 +533,9 @@ def panorama(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(env (size, 2 size, 3), seen (size, 2 size) bool)``: a lat-long panorama of
     the capture's background, each frame's pixels outside the subject (mask 0 and off the
-    fitted head) splatted along their camera rays, averaged. Unseen directions hold the
-    fit's sky. The background is taken as distant, which a selfie's scenery is.
+    fitted head) splatted along their camera rays, averaged. Unseen directions are filled
+    from the nearest seen ones (push-pull); with nothing seen, it is the fit's sky. The
+    background is taken as distant, which a selfie's scenery is.
 
     The cameras are known from the capture, so the frames are reprojected directly rather
     than through OpenCV's stitcher (which would re-estimate rotations and focal lengths from
@@ -568,7 +569,10 @@ def panorama(
         _, alpha = renderer.render(
             camera, scene.verts[row], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((9, 3))
         )
-        head = cv2.dilate((alpha > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        # A margin around the head: its antialiased outline mixes face and background.
+        margin = max(2, camera.width // 48)
+        kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+        head = cv2.dilate((alpha > 0).astype(np.uint8), kernel) > 0
         keep &= ~head
         dirs = ray_directions(camera)[keep]
         theta = np.arccos(np.clip(dirs[:, 1], -1, 1))
@@ -578,10 +582,32 @@ def panorama(
         index = r * width + c
         np.add.at(total, index, image[keep])
         np.add.at(count, index, 1.0)
-    seen = count > 0
-    env = sky_map(np.asarray(scene.lighting.sky_sh), height).reshape(-1, 3).astype(np.float64)
-    env[seen] = total[seen] / count[seen, None]
-    return env.reshape(height, width, 3).astype(np.float32), seen.reshape(height, width)
+    seen = (count > 0).reshape(height, width)
+    if not seen.any():
+        sky = sky_map(np.asarray(scene.lighting.sky_sh), height)
+        return sky.astype(np.float32), seen
+    mean = (total / np.maximum(count, 1.0)[:, None]).reshape(height, width, 3)
+    return _push_pull(mean, seen).astype(np.float32), seen
+
+
+def _push_pull(image: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Return ``image`` with unknown pixels filled from the nearest known ones at the
+    finest pyramid level that has any (known values averaged down, then pulled up)."""
+    levels = []
+    total, weight = image * known[..., None], known.astype(np.float64)
+    while total.shape[0] > 1 and total.shape[0] % 2 == 0 and total.shape[1] % 2 == 0:
+        levels.append((total, weight))
+        h, w = total.shape[0] // 2, total.shape[1] // 2
+        total = total.reshape(h, 2, w, 2, -1).sum(axis=(1, 3))
+        weight = weight.reshape(h, 2, w, 2).sum(axis=(1, 3))
+    filled = total.sum((0, 1)) / max(weight.sum(), 1e-12) * np.ones_like(total)
+    filled = np.where(weight[..., None] > 0, total / np.maximum(weight, 1e-12)[..., None], filled)
+    for total, weight in reversed(levels):
+        coarse = filled.repeat(2, axis=0).repeat(2, axis=1)
+        filled = np.where(
+            weight[..., None] > 0, total / np.maximum(weight, 1e-12)[..., None], coarse
+        )
+    return np.where(known[..., None], image, filled)
 
 
 def env_background(env: np.ndarray, camera) -> np.ndarray:
@@ -630,7 +656,9 @@ def write_video(path: Path, frames_srgb, fps: float = 24.0) -> None:
             raise SunstageError("no frames to write")
         writer.release()
         writer = None
-        os.replace(temporary, path)
+        from sunstage.io import publish
+
+        publish(temporary, path)
     finally:
         if writer is not None:
             writer.release()

@@ -4,3 +4,24 @@ import jax
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_enable_x64", False)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def truth_fit_dir(tmp_path_factory):
+    """A fit directory holding a tiny synthetic capture's true scene (6 frames at 64²,
+    noiseless, our renderer): what ``sunstage fit`` writes, in seconds instead of a fit."""
+    from morphable import load_builtin
+    from sunstage.synth.generate import config_for, synthesize
+    from sunstage.truth_fit import write_truth_fit
+
+    model = load_builtin()
+    root = tmp_path_factory.mktemp("truth_fit")
+    config = config_for(
+        "tiny", renderer="sunstage", frames=6, size=64, texture_size=128,
+        olat=0, other_suns=0, other_skies=0, views=0, noise=0.0,
+    )  # fmt: skip
+    synthesize(config, root / "capture", model=model)
+    return write_truth_fit(root / "capture", root / "fit", model=model)

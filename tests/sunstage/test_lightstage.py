@@ -1,7 +1,7 @@
 """Light-stage outputs of a fit: OLAT, relighting, sun position and colour, views, exports.
 
 The fit is a synthetic capture's ground truth written as a fit directory
-(:func:`sunstage.truth_fit.write_truth_fit`): every command reads it exactly as it reads
+(``truth_fit_dir`` in ``tests/conftest.py``): every command reads it exactly as it reads
 the output of ``sunstage fit``, and it costs seconds instead of a fit.
 """
 
@@ -20,27 +20,8 @@ SIZE = 64
 
 
 @pytest.fixture(scope="module")
-def fit_dir(tmp_path_factory):
-    from morphable import load_builtin
-    from sunstage.synth.generate import config_for, synthesize
-    from sunstage.truth_fit import write_truth_fit
-
-    model = load_builtin()
-    root = tmp_path_factory.mktemp("lightstage")
-    config = config_for(
-        "tiny",
-        renderer="sunstage",
-        frames=6,
-        size=SIZE,
-        texture_size=128,
-        olat=0,
-        other_suns=0,
-        other_skies=0,
-        views=0,
-        noise=0.0,
-    )
-    synthesize(config, root / "capture", model=model)
-    return write_truth_fit(root / "capture", root / "fit", model=model)
+def fit_dir(truth_fit_dir):
+    return truth_fit_dir
 
 
 def _smooth_sky(height=64):
