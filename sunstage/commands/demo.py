@@ -48,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--capture-frames", type=int, default=24, help="frames of the synthetic capture (0: skip)"
     )
+    parser.add_argument(
+        "--config", default="default", help="fit config for the capture (a name or a TOML file)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -62,7 +65,9 @@ def _face_albedo(model) -> np.ndarray:
 def run(args: argparse.Namespace) -> int:
     console = Console()
     from morphable import load_builtin
+    from sunstage.config import load_config
 
+    config = load_config(args.config)
     start = time.perf_counter()
     with console.status("loading the built-in head model (built on first use)"):
         model = load_builtin()
@@ -84,8 +89,10 @@ def run(args: argparse.Namespace) -> int:
         c2w = look_at_gl(eye, target, jnp.array([0.0, 1.0, 0.0]))
         return pinhole_from_c2w_gl(c2w, focal, focal, size / 2, size / 2, size, size)
 
-    budget = max(int(tile_count(*camera_at(a).project(verts)[:1], faces, (size, size)))
-                 for a in np.linspace(0, 2 * math.pi, args.views, endpoint=False))  # fmt: skip
+    budget = max(
+        int(tile_count(*camera_at(a).project(verts)[:1], faces, (size, size)))
+        for a in np.linspace(0, 2 * math.pi, args.views, endpoint=False)
+    )
     budget = int(budget * 1.2) + 256
     shadow_budget = int(int(shadow_tile_count(verts, faces, sun, resolution=512)) * 1.2) + 256
 
@@ -103,9 +110,14 @@ def run(args: argparse.Namespace) -> int:
         )
         visibility = sun_visibility(points, shadow)[..., None]
         diffuse, specular = blinn_phong(
-            albedo, jnp.full(albedo.shape[:2], 0.15), jnp.full(albedo.shape[:2], 25.0),
-            normal, camera.view_directions(points), sun[None, None], sun_rgb[None],
-        )  # fmt: skip
+            albedo,
+            jnp.full(albedo.shape[:2], 0.15),
+            jnp.full(albedo.shape[:2], 25.0),
+            normal,
+            camera.view_directions(points),
+            sun[None, None],
+            sun_rgb[None],
+        )
         radiance = visibility * (diffuse + specular) + albedo / math.pi * sh9_irradiance(
             sky, normal
         )
@@ -125,11 +137,12 @@ def run(args: argparse.Namespace) -> int:
             progress.advance(task)
 
     coarse = (
-        _coarse_on_synthetic(out, args.capture_frames, model, console)
+        _coarse_on_synthetic(out, args.capture_frames, config, model, console)
         if args.capture_frames
         else None
     )
-    photometric = _photometric_on_synthetic(out, model, console) if coarse else None
+    photometric = _photometric_on_synthetic(out, config, model, console) if coarse else None
+    outputs = _lightstage_outputs(out, console) if photometric else None
     status = {
         "coarse_fit": coarse,
         "photometric_fit": photometric,
@@ -141,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         "first_render_s_incl_compile": round(timings[0], 3),
         "views": args.views,
         "fit": "fit/fit.json" if photometric else None,
+        "lightstage_outputs": outputs,
         "fit_status": "photometric fit written" if photometric else "no fit yet (no capture)",
     }
     write_json(out / "status.json", status)
@@ -183,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
             if photometric
             else ["**No fit yet**: run with a capture (`--capture-frames`).", ""]
         ),
+        *(_lightstage_report(outputs) if outputs else []),
     ]
     write_text(out / "report.md", "\n".join(lines))
     console.print(f"wrote {out / 'report.md'} and {args.views} renders under {out / 'renders'}")
@@ -191,19 +206,120 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _photometric_on_synthetic(out: Path, model, console: Console) -> dict:
+def _lightstage_outputs(out: Path, console: Console) -> dict:
+    """Run the light-stage commands on the demo's fit; return what each wrote and took."""
+    from sunstage.cli import main
+
+    fit, target = out / "fit", out / "lightstage"
+    sky = out / "capture" / "ground_truth" / "sky.exr"
+    jobs = {
+        "relight_low_sun": [
+            "relight",
+            fit,
+            "--sun-elevation",
+            "12",
+            "--out",
+            target / "relight_low_sun.png",
+            "--background",
+            "frame",
+        ],
+        "relight_3000k_soft": [
+            "relight",
+            fit,
+            "--kelvin",
+            "3000",
+            "--soften",
+            "6",
+            "--out",
+            target / "relight_3000k_soft.png",
+        ],
+        "relight_morning": [
+            "relight",
+            fit,
+            "--time-of-day",
+            "08:30",
+            "--date",
+            "2026-06-21",
+            "--lat",
+            "37.87",
+            "--lon",
+            "-122.27",
+            "--utc-offset",
+            "-7",
+            "--out",
+            target / "relight_morning.png",
+        ],
+        "relight_sky_turned": [
+            "relight",
+            fit,
+            "--envmap",
+            sky,
+            "--rotate",
+            "120",
+            "--background",
+            "env",
+            "--out",
+            target / "relight_sky.png",
+        ],
+        "olat": ["olat", fit, "--directions", "fibonacci:64", "--out", target / "olat"],
+        "orbit": [
+            "view",
+            fit,
+            "--orbit",
+            "--views",
+            "24",
+            "--background",
+            "panorama",
+            "--out",
+            target / "orbit.mp4",
+        ],
+        "export": ["export", fit, "--out", target / "export"],
+    }
+    timings = {}
+    for name, command in jobs.items():
+        tick = time.perf_counter()
+        with console.status(f"light-stage outputs: {name}"):
+            if main([str(part) for part in command]) != 0:
+                raise RuntimeError(f"demo: `sunstage {command[0]}` failed")
+        timings[name] = round(time.perf_counter() - tick, 1)
+    return {"directory": "lightstage", "seconds": timings}
+
+
+def _lightstage_report(outputs: dict) -> list[str]:
+    seconds = outputs["seconds"]
+    return [
+        "## Light-stage outputs from the fit (`lightstage/`)",
+        "",
+        "A low sun over the capture frame; 3000 K with a 6° sun; the sun of 08:30 on the June "
+        "solstice in Berkeley; the capture's sky turned by 120° as an HDRI:",
+        "",
+        "![low sun](lightstage/relight_low_sun.png) ![3000 K](lightstage/relight_3000k_soft.png)"
+        " ![morning](lightstage/relight_morning.png) ![sky](lightstage/relight_sky.png)",
+        "",
+        f"64-light OLAT set (`lightstage/olat/`, {seconds['olat']} s):",
+        "",
+        "![OLAT](lightstage/olat/contact_sheet.png)",
+        "",
+        f"Turntable over a panorama stitched from the capture: `lightstage/orbit.mp4` "
+        f"({seconds['orbit']} s). glTF binary for viewers: `lightstage/export/head.glb`.",
+        "",
+        "Seconds per command (each includes loading the fit and compiling): "
+        + ", ".join(f"{k} {v}" for k, v in seconds.items()),
+        "",
+    ]
+
+
+def _photometric_on_synthetic(out: Path, config, model, console: Console) -> dict:
     """Run the photometric stage on the demo capture's coarse fit; score the sun direction."""
     import json
 
     from sunstage.capture import load_capture
     from sunstage.commands.fit import _photometric
-    from sunstage.config import load_config
     from sunstage.metrics import angle_deg
 
     capture_dir = out / "capture"
     tick = time.perf_counter()
-    _photometric(load_capture(capture_dir), load_config("default"), model, out / "fit", False,
-                 console)  # fmt: skip
+    _photometric(load_capture(capture_dir), config, model, out / "fit", False, console)
     record = json.loads((out / "fit" / "fit.json").read_text())
     truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
     error = angle_deg(record["lighting"]["sun_direction"], truth["sun"]["direction"])
@@ -217,11 +333,11 @@ def _photometric_on_synthetic(out: Path, model, console: Console) -> dict:
     }
 
 
-def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dict:
+def _coarse_on_synthetic(out: Path, frames: int, config, model, console: Console) -> dict:
     """Render a small synthetic capture, fit the coarse stage to it, score it on the truth."""
     from sunstage.capture import load_capture
     from sunstage.coarse import coarse_fit, observations_from_capture, save_coarse_fit
-    from sunstage.config import load_config, save_config
+    from sunstage.config import save_config
     from sunstage.metrics import coarse_errors, load_truth
     from sunstage.synth.generate import config_for, synthesize
 
@@ -231,7 +347,6 @@ def _coarse_on_synthetic(out: Path, frames: int, model, console: Console) -> dic
         synthesize(config_for("tiny", frames=frames, size=128), capture_dir, model=model)
     synth_s = time.perf_counter() - tick
     observations, masks, shots = observations_from_capture(load_capture(capture_dir))
-    config = load_config("default")
     save_config(config, out / "fit_config.toml")
     with console.status("coarse fit (landmarks, then silhouettes)"):
         fit = coarse_fit(model, observations, config.coarse, masks)

@@ -23,8 +23,29 @@ def test_unknown_subcommand_is_an_error(capsys):
 
 
 def test_demo_writes_renders_a_coarse_and_a_photometric_fit_and_a_report(tmp_path, capsys):
-    args = ["demo", "--out", str(tmp_path), "--views", "2", "--size", "64", "--capture-frames", "6"]
+    # A small photometric config: this is a test of the pipeline, not of the fit's accuracy.
+    config = tmp_path / "small.toml"
+    config.write_text(
+        "[photometric]\nsamples_per_frame = 1024\ntexture_size = 64\nsun_candidates = 96\n"
+        "search_samples_per_frame = 128\ntexture_levels = 1\nsun_levels = 1\n"
+        "alternations = 3\ndisplacement_steps = 12\n"
+    )
+    out = tmp_path / "demo"
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--views",
+        "2",
+        "--size",
+        "64",
+        "--capture-frames",
+        "6",
+        "--config",
+        str(config),
+    ]
     assert main(args) == 0
+    tmp_path = out
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["fit"] == "fit/fit.json" and (tmp_path / "fit" / "fit.json").is_file()
     photometric = status["photometric_fit"]
@@ -50,4 +71,17 @@ def test_demo_writes_renders_a_coarse_and_a_photometric_fit_and_a_report(tmp_pat
     assert image.shape == (64, 64, 3)
     assert image.std() > 10  # a head, not a blank frame
     assert "photometric fit" in (tmp_path / "report.md").read_text().lower()
+    outputs = tmp_path / "lightstage"
+    for name in (
+        "relight_low_sun.png",
+        "relight_3000k_soft.png",
+        "relight_morning.png",
+        "relight_sky.png",
+        "olat/contact_sheet.png",
+        "orbit.mp4",
+        "export/head.glb",
+    ):
+        assert (outputs / name).is_file(), name
+    assert len(list((outputs / "olat" / "olat").glob("*.exr"))) == 64
+    assert "Light-stage outputs" in (tmp_path / "report.md").read_text()
     assert not list(tmp_path.rglob("*.tmp"))
