@@ -1,23 +1,9 @@
 """Keep JAX strict in every test: no silent rank promotion, float32 by default."""
 
-import os
-import tempfile
-
 import jax
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_enable_x64", False)
-
-# One persistent compilation cache per test session, shared with the `sunstage` processes
-# the tests start (through the environment): the same functions are compiled for many
-# tests, and a resumed fit would otherwise compile everything again. A fresh directory per
-# session, so nothing carries over between runs.
-_CACHE = tempfile.mkdtemp(prefix="sunstage-test-jax-cache-")
-os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
-os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
 
 import pytest  # noqa: E402
 

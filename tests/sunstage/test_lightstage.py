@@ -66,7 +66,7 @@ def test_olat_combination_equals_the_direct_environment_render(fit_dir, tmp_path
                 "--out",
                 str(out),
                 "--shadow-resolution",
-                "256",
+                "128",
                 "--envmap",
                 str(tmp_path / "sky.exr"),
             ]
@@ -80,7 +80,7 @@ def test_olat_combination_equals_the_direct_environment_render(fit_dir, tmp_path
     combined = read_exr(out / "relit.exr")
 
     scene = lightstage.load_fit(fit_dir)
-    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=256)
+    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=128)
     dirs, rgb, remainder = env_light_split(jnp.asarray(sky), 512, (16, 32))
     assert float(jnp.abs(remainder).max()) == 0.0
     direct, alpha = renderer.render(scene.cameras[0], scene.verts[0], dirs, rgb, np.zeros((9, 3)))

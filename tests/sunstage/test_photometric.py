@@ -1,5 +1,6 @@
 """Photometric fit: recovery on its own image model, flags, determinism, resuming, outputs."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -15,10 +16,18 @@ from sunstage.metrics import angle_deg
 
 # Small enough for the test suite (a fit in tens of seconds), large enough to be well posed.
 SMALL = PhotometricConfig(
-    samples_per_frame=1024, texture_size=64, sun_candidates=96, search_samples_per_frame=128,
-    texture_levels=2, alternations=4, sun_steps=2, sun_levels=2, displacement_steps=12,
-    shadow_resolution=256, holdout_every=0,
-)  # fmt: skip
+    samples_per_frame=1024,
+    texture_size=64,
+    sun_candidates=96,
+    search_samples_per_frame=128,
+    texture_levels=2,
+    alternations=4,
+    sun_steps=2,
+    sun_levels=2,
+    displacement_steps=12,
+    shadow_resolution=256,
+    holdout_every=0,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +42,17 @@ def _capture(tmp_path_factory, model, name, **overrides):
 
     out = tmp_path_factory.mktemp(name) / "capture"
     config = config_for(
-        "tiny", renderer="sunstage", frames=12, size=96, texture_size=128,
-        olat=0, other_suns=0, other_skies=0, views=0, **overrides,
-    )  # fmt: skip
+        "tiny",
+        renderer="sunstage",
+        frames=12,
+        size=96,
+        texture_size=128,
+        olat=0,
+        other_suns=0,
+        other_skies=0,
+        views=0,
+        **overrides,
+    )
     synthesize(config, out, model=model)
     return out
 
@@ -52,10 +69,12 @@ def _truth_inputs(model, capture_dir, config):
 
     capture = load_capture(capture_dir)
     truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
-    verts = np.stack([
-        np.asarray(trimesh.load(capture_dir / f["mesh"], process=False).vertices, np.float32)
-        for f in truth["frames"]
-    ])  # fmt: skip
+    verts = np.stack(
+        [
+            np.asarray(trimesh.load(capture_dir / f["mesh"], process=False).vertices, np.float32)
+            for f in truth["frames"]
+        ]
+    )
     frames = list(capture.frames)
     cameras = [frame.camera() for frame in frames]
     return photometric.inputs_from_geometry(model, verts, cameras, frames, config), truth
@@ -91,8 +110,15 @@ def test_recovers_sun_light_and_exposure_of_its_own_image_model(sunny, model):
 
 
 def test_an_overcast_capture_is_flagged(tmp_path_factory, model):
-    capture = _capture(tmp_path_factory, model, "overcast", sky="overcast",
-                       sun_irradiance=0.2, sky_irradiance=2.5, kelvin=6500.0)  # fmt: skip
+    capture = _capture(
+        tmp_path_factory,
+        model,
+        "overcast",
+        sky="overcast",
+        sun_irradiance=0.2,
+        sky_irradiance=2.5,
+        kelvin=6500.0,
+    )
     inputs, _ = _truth_inputs(model, capture, SMALL)
     fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
     assert "OVERCAST" in fit.diagnostics["flags"]
@@ -115,20 +141,28 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
 
     checkpoint = tmp_path / "checkpoint.npz"
     with pytest.raises(Stop):
-        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
-                                    progress=stop_in_the_second_level)  # fmt: skip
+        photometric.photometric_fit(
+            inputs, faces, config, checkpoint=checkpoint, progress=stop_in_the_second_level
+        )
     with np.load(checkpoint) as saved:
         assert int(saved["level"]) == 0  # the first level's work is kept
     messages = []
     resumed = photometric.photometric_fit(
-        inputs, faces, config, checkpoint=checkpoint,
+        inputs,
+        faces,
+        config,
+        checkpoint=checkpoint,
         progress=lambda name, step, cost: messages.append(name),
-    )  # fmt: skip
+    )
     assert any(m.startswith("resumed after texture level") for m in messages)
-    np.testing.assert_allclose(np.asarray(resumed.lighting.sun_direction),
-                               np.asarray(reference.lighting.sun_direction), atol=1e-5)  # fmt: skip
-    np.testing.assert_allclose(np.asarray(resumed.reflectance.albedo),
-                               np.asarray(reference.reflectance.albedo), atol=1e-4)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(resumed.lighting.sun_direction),
+        np.asarray(reference.lighting.sun_direction),
+        atol=1e-5,
+    )
+    np.testing.assert_allclose(
+        np.asarray(resumed.reflectance.albedo), np.asarray(reference.reflectance.albedo), atol=1e-4
+    )
     # A checkpoint of other inputs (another config) is ignored, not applied.
     other = PhotometricConfig(**{**config.__dict__, "seed": 1})
     assert (
@@ -139,14 +173,36 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
 def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, tmp_path):
     """``sunstage fit`` killed (SIGKILL) during the photometric stage, then run again."""
     config_file = tmp_path / "small.toml"
+    # Smaller still than SMALL: this checks resuming and the outputs, not accuracy (two
+    # texture levels, so that there is a level boundary to be killed after).
+    config = dataclasses.replace(
+        SMALL,
+        samples_per_frame=512,
+        texture_size=32,
+        sun_candidates=48,
+        search_samples_per_frame=64,
+        alternations=2,
+        sun_steps=1,
+        sun_levels=1,
+        displacement_steps=4,
+    )
     fields = "\n".join(
         f"{k} = {json.dumps(v) if not isinstance(v, tuple) else json.dumps(list(v))}"
-        for k, v in SMALL.__dict__.items()
+        for k, v in config.__dict__.items()
     )
     config_file.write_text(f"[coarse]\nmask_steps = 2\n\n[photometric]\n{fields}\n")
     out = tmp_path / "fit"
-    command = [sys.executable, "-m", "sunstage.cli", "fit", str(sunny), "--out", str(out),
-               "--config", str(config_file)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "sunstage.cli",
+        "fit",
+        str(sunny),
+        "--out",
+        str(out),
+        "--config",
+        str(config_file),
+    ]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = out / "photometric_checkpoint.npz"
     deadline = time.time() + 600
@@ -189,10 +245,12 @@ def test_a_frame_with_nan_pixels_is_a_clear_error(sunny, model):
     images = [frame.image().copy() for frame in frames]
     images[1][10, 10, 0] = np.nan
     truth = json.loads((sunny / "ground_truth" / "scene.json").read_text())
-    verts = np.stack([
-        np.asarray(trimesh.load(sunny / f["mesh"], process=False).vertices, np.float32)
-        for f in truth["frames"][:2]
-    ])  # fmt: skip
+    verts = np.stack(
+        [
+            np.asarray(trimesh.load(sunny / f["mesh"], process=False).vertices, np.float32)
+            for f in truth["frames"][:2]
+        ]
+    )
     cameras = [frame.camera() for frame in frames]
     with pytest.raises(photometric.PhotometricError, match="frame 1 has NaN"):
         photometric.gather_samples(model, verts, cameras, images, [None, None], 64, 0)
