@@ -24,3 +24,12 @@ def truth_fit_dir(tmp_path_factory):
     )  # fmt: skip
     synthesize(config, root / "capture", model=model)
     return write_truth_fit(root / "capture", root / "fit", model=model)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop JAX's compiled executables after each test module: a whole session otherwise
+    keeps every one alive (each with its own mapped code pages), and late tests crashed
+    with segfaults inside XLA:CPU in long sessions."""
+    yield
+    jax.clear_caches()

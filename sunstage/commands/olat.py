@@ -47,6 +47,9 @@ def run(args: argparse.Namespace) -> int:
     from sunstage.render_fit import FitRenderer
 
     console = Console(stderr=True)
+    from sunstage.commands.relight import check_view_arguments
+
+    check_view_arguments(args)
     directions = lightstage.light_directions(args.directions)
     scene = lightstage.load_fit(args.fit)
     row = scene.frame(args.frame) if args.frame is not None else 0

@@ -131,6 +131,15 @@ def add_view_arguments(parser) -> None:
     )
 
 
+def check_view_arguments(args) -> None:
+    """Reject sizes no render can have, before anything is loaded."""
+    if args.size is not None and not 8 <= args.size <= 8192:
+        raise SunstageError("--size must be between 8 and 8192 pixels")
+    resolution = getattr(args, "shadow_resolution", None)
+    if resolution is not None and not 16 <= resolution <= 8192:
+        raise SunstageError("--shadow-resolution must be between 16 and 8192")
+
+
 def _vector(n: int):
     def parse(text: str) -> np.ndarray:
         try:
@@ -155,6 +164,11 @@ def run(args: argparse.Namespace) -> int:
         raise SunstageError("--sun-orbit writes a video: give --out a .mp4 name")
     if not args.sun_orbit and suffix not in (".png", ".exr"):
         raise SunstageError("--out must end in .png or .exr (or .mp4 with --sun-orbit)")
+    check_view_arguments(args)
+    if args.soften < 0 or args.soften_samples < 1 or args.env_lights < 1:
+        raise SunstageError("--soften must be >= 0, --soften-samples and --env-lights >= 1")
+    if args.sun_orbit is not None and args.sun_orbit < 2:
+        raise SunstageError("--sun-orbit needs at least 2 frames")
     scene = load_scene_for(args)
     scene = edited(scene, args)
     row = scene.frame(args.frame) if args.frame is not None else 0

@@ -90,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise SunstageError("--out must be an .mp4 file")
     if args.views < 2:
         raise SunstageError("--views must be at least 2")
+    relight.check_view_arguments(args)
     scene = relight.load_scene_for(args)
     row = scene.frame(args.frame) if args.frame is not None else 0
     camera = lightstage.resized(scene.cameras[row], args.size)

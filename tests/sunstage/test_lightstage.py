@@ -298,6 +298,12 @@ def test_bad_requests_are_clear_errors(fit_dir, tmp_path, capsys):
     assert "frame 999 is not in this fit" in capsys.readouterr().err
     assert main(["relight", str(fit_dir), "--out", str(tmp_path / "x.gif")]) == 2
     assert ".png or .exr" in capsys.readouterr().err
+    assert main(["relight", str(fit_dir), "--size", "0", "--out", str(tmp_path / "x.png")]) == 2
+    assert "--size" in capsys.readouterr().err
+    assert (
+        main(["relight", str(fit_dir), "--env-lights", "0", "--out", str(tmp_path / "x.png")]) == 2
+    )
+    assert "--env-lights" in capsys.readouterr().err
     assert main(["olat", str(fit_dir), "--directions", "fibonacci:x", "--out", str(tmp_path)]) == 2
     assert "fibonacci:N" in capsys.readouterr().err
     assert (
