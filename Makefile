@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/sunstage demo --out demo_output
 
+# Two workers, a test file to each at a time (module fixtures are built once). The head
+# model is built first, so that the workers do not race to build its cache.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/sunstage model build
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
