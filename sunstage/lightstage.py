@@ -320,7 +320,7 @@ def elevation_azimuth(direction, north_deg: float = 0.0) -> tuple[float, float]:
 _SRGB_FROM_XYZ = np.array(
     [[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]]
 )
-_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # linear sRGB (Rec. 709) luminance
 
 
 def kelvin_rgb(kelvin: float) -> np.ndarray:
@@ -343,7 +343,7 @@ def kelvin_rgb(kelvin: float) -> np.ndarray:
     else:
         y = 3.0817580 * x**3 - 5.87338670 * x**2 + 3.75112997 * x - 0.37001483
     rgb = np.maximum(_SRGB_FROM_XYZ @ np.array([x / y, 1.0, (1.0 - x - y) / y]), 0.0)
-    return (rgb / (_LUMINANCE @ rgb)).astype(np.float32)
+    return (rgb / (LUMINANCE @ rgb)).astype(np.float32)
 
 
 # Direct-beam colour temperature of a clear-sky sun by elevation (degrees): a smooth
@@ -549,7 +549,7 @@ def panorama(
         raise FitError("this fit does not record its capture directory; pass --capture")
     from sunstage.render_fit import FitRenderer
 
-    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=64)
+    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions)
     height, width = size, 2 * size
     total = np.zeros((height * width, 3))
     count = np.zeros(height * width)

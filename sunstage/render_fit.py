@@ -61,7 +61,19 @@ class Render(eqx.Module):
     alpha: Float[Array, "H W"]
 
 
-def _surface(assets: SceneAssets, camera, verts, budget: int):
+class _Surface(eqx.Module):
+    """Per-pixel surface of one view, computed once and shaded by every light."""
+
+    fragments: object
+    pos_h: Array
+    normal: Array
+    points: Array
+    view: Array
+    albedo: Array
+    maps: Array  # k_s and shininess
+
+
+def _surface(assets: SceneAssets, camera, verts, budget: int) -> _Surface:
     pos_h, depth = camera.project(verts)
     fragments = rasterize(
         pos_h, depth, assets.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
@@ -76,22 +88,19 @@ def _surface(assets: SceneAssets, camera, verts, budget: int):
         interpolate(dp_dv, fragments, assets.uv_faces),
         sample_texture(assets.displacement_grad, uv),
     )
-    return fragments, pos_h, normal, uv, points
+    return _Surface(
+        fragments=fragments,
+        pos_h=pos_h,
+        normal=normal,
+        points=points,
+        view=camera.view_directions(points),
+        albedo=sample_texture(assets.albedo, uv),
+        maps=sample_texture(assets.specular, uv),
+    )
 
 
 def _light_radiance(
-    assets,
-    verts,
-    points,
-    normal,
-    view,
-    albedo,
-    maps,
-    direction,
-    rgb,
-    *,
-    shadow_budget,
-    shadow_resolution,
+    assets, verts, surface: _Surface, direction, rgb, *, shadow_budget, shadow_resolution
 ):
     """Return ``(radiance (H, W, 3), overflow)`` of one shadowed directional light."""
     shadow = shadow_map(
@@ -103,14 +112,16 @@ def _light_radiance(
         cull_backfaces=True,
         max_tiles=shadow_budget,
     )
-    visibility = sun_visibility(points, shadow, sharpness=SHADOW_SHARPNESS, bias=SHADOW_BIAS)
-    shape = normal.shape
+    visibility = sun_visibility(
+        surface.points, shadow, sharpness=SHADOW_SHARPNESS, bias=SHADOW_BIAS
+    )
+    shape = surface.normal.shape
     diffuse, specular = blinn_phong(
-        albedo,
-        maps[..., 0],
-        maps[..., 1],
-        normal,
-        view,
+        surface.albedo,
+        surface.maps[..., 0],
+        surface.maps[..., 1],
+        surface.normal,
+        surface.view,
         jnp.broadcast_to(direction[None, None, :], shape),
         jnp.broadcast_to(rgb[None, None, :], shape),
     )
@@ -130,22 +141,16 @@ def render_lights(
     shadow_resolution: int,
 ) -> tuple[Render, Array]:
     """Return ``(Render, overflow)``: the head under ``L`` shadowed directional lights
-    (world directions toward each light, RGB irradiance) plus the SH9 sky ``sky_sh``."""
-    fragments, pos_h, normal, uv, points = _surface(assets, camera, verts, budget)
-    albedo = sample_texture(assets.albedo, uv)
-    maps = sample_texture(assets.specular, uv)
-    view = camera.view_directions(points)
+    (world directions toward each light, RGB irradiance; ``L`` may be 0) plus the SH9 sky
+    ``sky_sh``."""
+    surface = _surface(assets, camera, verts, budget)
 
     def add(carry, light):
         total, overflow = carry
         radiance, light_overflow = _light_radiance(
             assets,
             verts,
-            points,
-            normal,
-            view,
-            albedo,
-            maps,
+            surface,
             light[0],
             light[1],
             shadow_budget=shadow_budget,
@@ -153,9 +158,10 @@ def render_lights(
         )
         return (total + radiance, overflow | light_overflow), None
 
-    sky = albedo / math.pi * sh9_irradiance(sky_sh, normal)
-    (radiance, overflow), _ = jax.lax.scan(add, (sky, fragments.overflow), (directions, rgb))
-    return _finish(fragments, pos_h, assets, radiance), overflow
+    sky = surface.albedo / math.pi * sh9_irradiance(sky_sh, surface.normal)
+    start = (sky, surface.fragments.overflow)
+    (radiance, overflow), _ = jax.lax.scan(add, start, (directions, rgb))
+    return _finish(surface, assets, radiance), overflow
 
 
 def render_olat(
@@ -170,31 +176,24 @@ def render_olat(
 ) -> tuple[Float[Array, "L H W 3"], Float[Array, "H W"], Array]:
     """Return ``(images, alpha, overflow)``: one image per light of unit irradiance
     ``(1, 1, 1)``, no sky. The surface is rasterized once for all of them."""
-    fragments, pos_h, normal, uv, points = _surface(assets, camera, verts, budget)
-    albedo = sample_texture(assets.albedo, uv)
-    maps = sample_texture(assets.specular, uv)
-    view = camera.view_directions(points)
+    surface = _surface(assets, camera, verts, budget)
     white = jnp.ones(3, verts.dtype)
 
     def one(direction):
         radiance, overflow = _light_radiance(
             assets,
             verts,
-            points,
-            normal,
-            view,
-            albedo,
-            maps,
+            surface,
             direction,
             white,
             shadow_budget=shadow_budget,
             shadow_resolution=shadow_resolution,
         )
-        return _finish(fragments, pos_h, assets, radiance).image, overflow
+        return _finish(surface, assets, radiance).image, overflow
 
     images, overflow = jax.lax.map(one, directions)
-    alpha = _finish(fragments, pos_h, assets, jnp.zeros_like(normal)).alpha
-    return images, alpha, fragments.overflow | jnp.any(overflow)
+    alpha = _finish(surface, assets, jnp.zeros_like(surface.normal)).alpha
+    return images, alpha, surface.fragments.overflow | jnp.any(overflow)
 
 
 def _max_shadow_need(verts, faces, directions, *, resolution):
@@ -203,20 +202,24 @@ def _max_shadow_need(verts, faces, directions, *, resolution):
 
 
 def _covered_normals(assets, camera, verts, *, budget):
-    fragments, _, normal, _, _ = _surface(assets, camera, verts, budget)
-    return jnp.where(fragments.mask[..., None], normal, 0.0), fragments.overflow
+    surface = _surface(assets, camera, verts, budget)
+    normal = jnp.where(surface.fragments.mask[..., None], surface.normal, 0.0)
+    return normal, surface.fragments.overflow
 
 
-def _finish(fragments, pos_h, assets, radiance) -> Render:
+def _finish(surface: _Surface, assets, radiance) -> Render:
     """Antialias the radiance and the coverage together (blending is linear in both)."""
+    fragments = surface.fragments
     covered = fragments.mask[..., None]
     rgba = jnp.concatenate(
         [jnp.where(covered, radiance, 0.0), covered.astype(radiance.dtype)], axis=-1
     )
-    rgba = antialias(rgba, fragments, pos_h, assets.faces, assets.neighbors)
+    rgba = antialias(rgba, fragments, surface.pos_h, assets.faces, assets.neighbors)
     return Render(image=rgba[..., :3], alpha=jnp.clip(rgba[..., 3], 0.0, 1.0))
 
 
+# Module-level jitted functions: renderers of the same fit (or any fit with the same mesh
+# and texture sizes) reuse one another's compilations.
 _STATICS = ("budget", "shadow_budget", "shadow_resolution")
 _RENDER = jax.jit(render_lights, static_argnames=_STATICS)
 _OLAT = jax.jit(render_olat, static_argnames=_STATICS)
@@ -268,12 +271,6 @@ class FitRenderer:
         self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
         self._budget = 0
         self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution
-        # Shared jitted functions: renderers of the same fit (or any fit with the same mesh
-        # and texture sizes) reuse one another's compilations.
-        self._render = _RENDER
-        self._olat = _OLAT
-        self._normals = _NORMALS
-        self._shadow_need = _SHADOW_NEED
 
     def shadow_resolution_for(self, camera) -> int:
         """Return the shadow-map side for a view: the renderer's, or by default 256 up to
@@ -287,9 +284,11 @@ class FitRenderer:
         pos_h, _ = camera.project(verts)
         need = int(tile_count(pos_h, self.assets.faces, camera.resolution))
         self._budget = max(self._budget, _rounded_budget(need))
-        shadow_need = int(
-            self._shadow_need(verts, self.assets.faces, directions, resolution=resolution)
-        )
+        shadow_need = 0
+        if directions.shape[0]:
+            shadow_need = int(
+                _SHADOW_NEED(verts, self.assets.faces, directions, resolution=resolution)
+            )
         known = self._shadow_budget.get(resolution, 0)
         self._shadow_budget[resolution] = max(known, _rounded_budget(shadow_need))
         return self._known(resolution)
@@ -321,13 +320,14 @@ class FitRenderer:
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         rgb = np.asarray(rgb, np.float32).reshape(-1, 3)
         # Pad the lights to a power of two with black ones: one compilation serves every
-        # light count up to it (a black light costs a shadow map, so at most 2x).
+        # light count up to it (a black light costs a shadow map, so at most 2x). No light
+        # at all (coverage, sky only) is a scan of length zero: no shadow map.
         count = directions.shape[0]
-        pad = (1 << max(0, count - 1).bit_length()) - count
+        pad = (1 << (count - 1).bit_length()) - count if count else 0
         directions = np.concatenate([directions, np.tile([[0.0, 1.0, 0.0]], (pad, 1))])
         rgb = np.concatenate([rgb, np.zeros((pad, 3))])
         result, _ = self._call(
-            self._render,
+            _RENDER,
             camera,
             jnp.asarray(verts, jnp.float32),
             jnp.asarray(directions, jnp.float32),
@@ -349,7 +349,7 @@ class FitRenderer:
             count = block.shape[0]
             padded = np.concatenate([block, np.repeat(block[-1:], chunk - count, 0)])
             images, _, _ = self._call(
-                self._olat, camera, verts, jnp.asarray(padded), resolution=resolution
+                _OLAT, camera, verts, jnp.asarray(padded), resolution=resolution
             )
             yield start, np.asarray(images[:count])
 
@@ -358,7 +358,7 @@ class FitRenderer:
         verts = jnp.asarray(verts, jnp.float32)
         pos_h, _ = camera.project(verts)
         budget = _rounded_budget(int(tile_count(pos_h, self.assets.faces, camera.resolution)))
-        normal, overflow = self._normals(self.assets, camera, verts, budget=budget)
+        normal, overflow = _NORMALS(self.assets, camera, verts, budget=budget)
         assert not bool(overflow)
         return np.asarray(normal)
 

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     fit = Path(args.fit)
     out = Path(args.out)
-    needed = [fit / "mesh" / "head.obj", fit / "maps" / "albedo.png", fit / "maps"]
+    needed = [fit / "mesh" / "head.obj", fit / "mesh" / "head.ply", fit / "maps" / "albedo.png"]
     missing = [str(p) for p in needed if not p.exists()]
     if missing:
         raise SunstageError(f"{fit} is not a complete fit (missing {', '.join(missing)})")
@@ -78,11 +78,14 @@ def write_glb(fit: Path, path: Path) -> Path:
     import trimesh
     from PIL import Image
 
+    from morphable import load_builtin
     from sunstage.io import _atomic_write_bytes
 
-    mesh = trimesh.load(fit / "mesh" / "head.obj", process=False, maintain_order=True)
-    verts = np.asarray(mesh.vertices)
-    faces, uv_faces, uvs = _obj_faces(fit / "mesh" / "head.obj")
+    # The fit's mesh is the built-in head: its triangles and seam-split UVs come from the
+    # model; the fitted (neutral) vertex positions from the fit's PLY.
+    model = load_builtin()
+    verts = np.asarray(trimesh.load(fit / "mesh" / "head.ply", process=False).vertices)
+    faces, uv_faces, uvs = (np.asarray(a) for a in (model.faces, model.uv_faces, model.uvs))
     corners = np.stack([faces.reshape(-1), uv_faces.reshape(-1)], -1)
     unique, inverse = np.unique(corners, axis=0, return_inverse=True)
     record = json.loads((fit / "fit.json").read_text())
@@ -99,16 +102,3 @@ def write_glb(fit: Path, path: Path) -> Path:
     )
     _atomic_write_bytes(path, split.export(file_type="glb"))
     return path
-
-
-def _obj_faces(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return ``(faces, uv_faces, uvs)`` (0-based) of an OBJ with ``f v/vt`` triangles."""
-    faces, uv_faces, uvs = [], [], []
-    for line in Path(path).read_text().splitlines():
-        if line.startswith("vt "):
-            uvs.append([float(v) for v in line.split()[1:3]])
-        elif line.startswith("f "):
-            pairs = [corner.split("/") for corner in line.split()[1:4]]
-            faces.append([int(p[0]) - 1 for p in pairs])
-            uv_faces.append([int(p[1]) - 1 for p in pairs])
-    return np.asarray(faces), np.asarray(uv_faces), np.asarray(uvs)

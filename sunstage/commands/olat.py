@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
                 index = start + k
                 image = image * exposure
                 write_exr(out / "olat" / f"{index:04d}.exr", image)
-                relit += weights[index][None, None, :] * image
+                if env is not None:
+                    relit += weights[index][None, None, :] * image
                 if index in sheet:
                     tiles.append(
                         linear_to_srgb(np.clip(image / max(np.percentile(image, 99.5), 1e-6), 0, 1))

@@ -157,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from sunstage import lightstage
+    from sunstage.lightstage import composite
 
     console = Console(stderr=True)
     suffix = args.out.suffix.lower()
@@ -194,12 +195,16 @@ def run(args: argparse.Namespace) -> int:
                     sun[1],
                 ),
             )
-            image = _render(renderer, camera, verts, turned, args) * exposure
-            frames.append(_srgb(image, background))
+            image, alpha = render_lighting(
+                renderer, camera, verts, turned, args, args.soften, args.soften_samples
+            )
+            frames.append(_srgb(composite(image * exposure, alpha, background)))
         lightstage.write_video(args.out, frames)
     else:
-        image = _render(renderer, camera, verts, lights, args) * exposure
-        write_image(args.out, image, background)
+        image, alpha = render_lighting(
+            renderer, camera, verts, lights, args, args.soften, args.soften_samples
+        )
+        write_image(args.out, composite(image * exposure, alpha, background))
     console.print(f"relight: frame {scene.frame_indices[row]} -> {args.out}")
     return 0
 
@@ -259,8 +264,7 @@ def _painted(albedo: np.ndarray, path: Path) -> np.ndarray:
 
 
 def lighting_from_args(scene, args, console) -> dict:
-    """Return ``{"sun": (direction, rgb) | None, "extra": [(dir, rgb)], "sky": sh9,
-    "env": map | None}`` from the command line, starting from the fit's light."""
+    """Return the :func:`lighting` the command line asks for, starting from the fit's."""
     from sunstage import lightstage
 
     fit_dir = np.asarray(scene.lighting.sun_direction, np.float32)
@@ -272,22 +276,11 @@ def lighting_from_args(scene, args, console) -> dict:
         or args.time_of_day is not None
     )
     env = None
-    sky = np.asarray(scene.lighting.sky_sh, np.float32)
     direction, rgb = fit_dir, fit_rgb
     if args.envmap is not None:
-        from sunstage.capture import read_exr
-
-        try:
-            env = lightstage.rotate_env(read_exr(args.envmap), args.rotate) * args.env_scale
-        except (OSError, ValueError) as error:
-            raise SunstageError(f"{args.envmap}: not a readable EXR ({error})") from None
-        if env.ndim != 3 or env.shape[1] != 2 * env.shape[0] or not np.all(np.isfinite(env)):
-            raise SunstageError(f"{args.envmap}: expected a finite lat-long map (W = 2 H)")
-        sky = np.zeros((9, 3), np.float32)
+        env = read_env(args.envmap, args.rotate, args.env_scale)
         if not sun_options:
             direction = None
-    if args.no_sky:
-        sky = np.zeros((9, 3), np.float32)
     if args.time_of_day is not None:
         when = _local_time(args)
         direction, rgb, (elevation, azimuth) = lightstage.time_of_day_sun(
@@ -312,7 +305,7 @@ def lighting_from_args(scene, args, console) -> dict:
             azimuth = args.sun_azimuth
         direction = lightstage.sun_direction(elevation, azimuth, args.north)
     if args.kelvin is not None:
-        luminance = float(np.dot([0.2126, 0.7152, 0.0722], rgb))
+        luminance = float(lightstage.LUMINANCE @ rgb)
         rgb = lightstage.kelvin_rgb(args.kelvin) * luminance
     sun = None
     if direction is not None and not args.no_sun:
@@ -323,12 +316,45 @@ def lighting_from_args(scene, args, console) -> dict:
         if norm < 1e-9:
             raise SunstageError("--add-light direction must not be zero")
         extra.append((light[:3] / norm, light[3:]))
+    return lighting(
+        scene,
+        sun=sun,
+        env=env,
+        env_light_count=args.env_lights,
+        extra=extra,
+        fit_sky=not args.no_sky,
+    )
+
+
+def lighting(scene, *, sun, env=None, env_light_count: int = 64, extra=(), fit_sky=True) -> dict:
+    """Return the lighting dict the renders take: ``sun`` ``(direction, rgb)`` or None,
+    ``extra`` lights, the fit's sky unless ``fit_sky`` is False or a map ``env`` replaces
+    it, and the map as ``env_light_count`` shadowed lights plus its SH9 remainder."""
+    from sunstage import lightstage
+
+    sky = np.zeros((9, 3), np.float32)
+    if fit_sky and env is None:
+        sky = np.asarray(scene.lighting.sky_sh, np.float32)
     env_lights = None
     if env is not None:
-        env_dirs, env_rgb, remainder = lightstage.env_lights(env, args.env_lights)
+        env_dirs, env_rgb, remainder = lightstage.env_lights(env, env_light_count)
         env_lights = (env_dirs, env_rgb)
         sky = sky + remainder
-    return {"sun": sun, "extra": extra, "sky": sky, "env": env, "env_lights": env_lights}
+    return {"sun": sun, "extra": list(extra), "sky": sky, "env": env, "env_lights": env_lights}
+
+
+def read_env(path: Path, rotate: float = 0.0, scale: float = 1.0) -> np.ndarray:
+    """Return a lat-long HDR map from an EXR, turned and scaled; clear errors otherwise."""
+    from sunstage import lightstage
+    from sunstage.capture import read_exr
+
+    try:
+        env = read_exr(path)
+    except (OSError, ValueError) as error:
+        raise SunstageError(f"{path}: not a readable EXR ({error})") from None
+    if env.ndim != 3 or env.shape[1] != 2 * env.shape[0] or not np.all(np.isfinite(env)):
+        raise SunstageError(f"{path}: expected a finite lat-long map (W = 2 H)")
+    return lightstage.rotate_env(env, rotate) * scale
 
 
 def _local_time(args) -> dt.datetime:
@@ -383,22 +409,6 @@ def render_lighting(
     return image, alpha
 
 
-def _render(renderer, camera, verts, lights, args) -> _Rendered:
-    return _Rendered(
-        *render_lighting(renderer, camera, verts, lights, args, args.soften, args.soften_samples)
-    )
-
-
-class _Rendered:
-    """A premultiplied render and its coverage; multiplying scales the image only."""
-
-    def __init__(self, image, alpha):
-        self.image, self.alpha = image, alpha
-
-    def __mul__(self, gain: float):
-        return _Rendered(self.image * gain, self.alpha)
-
-
 def background_for(scene, args, camera, row: int, env) -> np.ndarray | None:
     """Return the ``(H, W, 3)`` linear background ``--background`` asks for, or None."""
     from sunstage import lightstage
@@ -425,23 +435,21 @@ def background_for(scene, args, camera, row: int, env) -> np.ndarray | None:
     return cv2.resize(frame, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
 
 
-def _srgb(rendered: _Rendered, background) -> np.ndarray:
+def _srgb(linear: np.ndarray) -> np.ndarray:
     from sunstage.capture import linear_to_srgb
-    from sunstage.lightstage import composite
 
-    return linear_to_srgb(np.clip(composite(rendered.image, rendered.alpha, background), 0, 1))
+    return linear_to_srgb(np.clip(linear, 0, 1))
 
 
-def write_image(path: Path, rendered: _Rendered, background) -> None:
-    """Write a render over its background: ``.png`` sRGB (clipped) or ``.exr`` linear."""
+def write_image(path: Path, linear: np.ndarray) -> None:
+    """Write a composited render: ``.png`` sRGB (clipped) or ``.exr`` linear."""
     from sunstage.capture import write_exr
     from sunstage.io import write_png
-    from sunstage.lightstage import composite
 
     if Path(path).suffix.lower() == ".exr":
-        write_exr(path, composite(rendered.image, rendered.alpha, background))
+        write_exr(path, linear)
     else:
-        write_png(path, _srgb(rendered, background))
+        write_png(path, _srgb(linear))
 
 
 def _progress(console, items, description: str):

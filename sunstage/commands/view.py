@@ -100,23 +100,11 @@ def run(args: argparse.Namespace) -> int:
         cameras = lightstage.orbit_cameras(camera, center, args.views, args.degrees)
     else:
         cameras = lightstage.dolly_zoom_cameras(camera, center, args.views, *args.distance)
-    options = argparse.Namespace(
-        sun_direction=None,
-        sun_elevation=None,
-        sun_azimuth=None,
-        time_of_day=None,
-        envmap=args.envmap,
-        rotate=0.0,
-        env_scale=1.0,
-        env_lights=64,
-        no_sky=False,
-        kelvin=None,
-        no_sun=False,
-        sun_intensity=1.0,
-        add_light=[],
-        north=0.0,
-    )
-    lights = relight.lighting_from_args(scene, options, console)
+    if args.envmap is not None:
+        lights = relight.lighting(scene, sun=None, env=relight.read_env(args.envmap))
+    else:
+        sun = (np.asarray(scene.lighting.sun_direction), np.asarray(scene.lighting.sun_rgb))
+        lights = relight.lighting(scene, sun=sun)
     renderer = relight.renderer_for(scene)
     pano = None
     if args.background == "panorama":
