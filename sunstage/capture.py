@@ -45,7 +45,9 @@ _NERFSTUDIO_IGNORED = ("aabb_scale", "applied_transform", "applied_scale", "ply_
 _TOP_KEYS = ("camera_model", "frames", "sunstage", *_INTRINSIC_KEYS, *_DISTORTION_KEYS)
 _FRAME_KEYS = ("file_path", "transform_matrix", "mask_path", "sunstage", "colmap_im_id")
 _FRAME_SUNSTAGE_KEYS = ("section", "time_s", "landmarks")
-_CAPTURE_SUNSTAGE_KEYS = ("capture_datetime", "latitude", "longitude", "test_frames", "synthetic")
+_CAPTURE_SUNSTAGE_KEYS = (
+    "capture_datetime", "latitude", "longitude", "test_frames", "synthetic", "prepared",
+)  # fmt: skip
 _TEST_KEYS = (
     "file_path",
     "kind",
@@ -273,6 +275,7 @@ class Capture:
     latitude: float | None = None
     longitude: float | None = None
     synthetic: dict | None = None
+    prepared: dict | None = None
 
     def section(self, name: str) -> tuple[Frame, ...]:
         """Return the frames of one section (``rotation``, ``arc`` or ``ignore``)."""
@@ -291,7 +294,7 @@ class Capture:
             frames.append(record)
         out["frames"] = frames
         sunstage: dict = {}
-        for key in ("capture_datetime", "latitude", "longitude", "synthetic"):
+        for key in ("capture_datetime", "latitude", "longitude", "synthetic", "prepared"):
             if getattr(self, key) is not None:
                 sunstage[key] = getattr(self, key)
         sunstage["test_frames"] = [test.to_json(top) for test in self.test_frames]
@@ -842,8 +845,9 @@ def load_capture(path: str | Path, *, check_images: bool = True) -> Capture:
                 problems.add("sunstage.capture_datetime", "must be an ISO 8601 string")
             else:
                 fields["capture_datetime"] = extra["capture_datetime"]
-        if extra.get("synthetic") is not None:
-            fields["synthetic"] = extra["synthetic"]
+        for key in ("synthetic", "prepared"):
+            if extra.get(key) is not None:
+                fields[key] = extra[key]
         test_records = extra.get("test_frames", [])
         if not isinstance(test_records, list):
             problems.add("sunstage.test_frames", "must be a list")

@@ -10,7 +10,9 @@ from sunstage.errors import SunstageError
 
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
 # subcommand and sets ``func`` (taking the parsed namespace, returning an exit code).
-COMMAND_MODULES = ("demo", "export", "fit", "model", "olat", "relight", "synth", "view")
+COMMAND_MODULES = (
+    "demo", "export", "fit", "model", "olat", "prepare", "relight", "synth", "view",
+)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

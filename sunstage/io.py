@@ -61,6 +61,14 @@ def write_png(path: Path, srgb: np.ndarray) -> None:
     _atomic_write_bytes(path, encoded.tobytes())
 
 
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    """Write an ``(H, W)`` uint8 mask (255 skin, 128 ignore, 0 background) as a PNG, atomically."""
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(mask, np.uint8))
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG")
+    _atomic_write_bytes(path, encoded.tobytes())
+
+
 def write_bytes_from_figure(path: Path, figure) -> None:
     """Write a matplotlib ``figure`` as a PNG, atomically."""
     import io

@@ -31,6 +31,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--spp", type=int, help="Mitsuba samples per pixel")
     parser.add_argument("--jpeg", type=int, dest="jpeg_quality", help="write JPEG frames")
     parser.add_argument("--noise", type=float, help="sensor noise scale (0 = none)")
+    parser.add_argument(
+        "--head-fraction", type=float, help="share of the image height the head spans"
+    )
+    parser.add_argument(
+        "--backdrop", choices=("sky", "city"),
+        help="what is seen behind the head: the sky map, or a street scene to track",
+    )  # fmt: skip
+    parser.add_argument("--blink-every", type=int, help="shut the eyes every N frames (0: never)")
+    parser.add_argument(
+        "--glare-every", type=int, help="paint a blown-out highlight every N frames (0: never)"
+    )
+    parser.add_argument(
+        "--video", action="store_true",
+        help="also write the training frames as OUT/video.mp4 (10 frames per second), "
+        "the input 'sunstage prepare' takes",
+    )  # fmt: skip
     parser.set_defaults(func=run)
 
 
@@ -38,11 +54,12 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    from sunstage.synth.generate import config_for, synthesize
+    from sunstage.synth.generate import config_for, synthesize, write_capture_video
 
     names = (
         "frames", "size", "seed", "sky", "sky_rotation", "sun_elevation", "sun_azimuth",
         "kelvin", "rotation_deg", "arc_frames", "renderer", "spp", "jpeg_quality", "noise",
+        "head_fraction", "backdrop", "blink_every", "glare_every",
     )  # fmt: skip
     config = config_for(args.preset, **{name: getattr(args, name) for name in names})
     console = Console(stderr=True)
@@ -54,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
             bar.update(task, completed=done, total=total, description=f"rendering {name}")
 
         summary = synthesize(config, args.out, progress=progress)
+    if args.video:
+        video = write_capture_video(args.out)
+        console.print(f"wrote {video}")
     console.print(
         f"wrote {summary['frames']} frames and {summary['test_frames']} test frames to "
         f"{args.out} in {summary['total_s']:.1f} s ({summary['rendered']} rendered now)"

@@ -24,8 +24,9 @@ import numpy as np
 
 from sunstage.capture import linear_to_srgb, write_exr
 from sunstage.errors import SunstageError
-from sunstage.io import _atomic_write_bytes, write_json, write_png
+from sunstage.io import _atomic_write_bytes, write_json, write_mask, write_png
 from sunstage.synth import sky as sky_mod
+from sunstage.synth.backdrop import BACKDROPS, backdrop_map
 
 FORMAT_VERSION = 1
 _FACE_TARGET = np.array([0.0, 0.035, 0.06])  # model-frame point the phone aims at (nose bridge)
@@ -57,6 +58,8 @@ class SynthConfig:
     head_jitter_m: float = 0.003
     expression_jitter: float = 0.15
     blink_every: int = 23
+    glare_every: int = 0
+    backdrop: str = "sky"
     exposure_jitter: float = 0.08
     noise: float = 1.0
     jpeg_quality: int = 0
@@ -84,6 +87,10 @@ class SynthConfig:
             problems.append("--jpeg quality must be 0 (PNG) .. 100")
         if self.spp < 1:
             problems.append("--spp must be at least 1")
+        if self.glare_every < 0 or self.blink_every < 0:
+            problems.append("blink and glare intervals must be 0 (never) or positive")
+        if self.backdrop not in BACKDROPS:
+            problems.append(f"--backdrop must be one of {', '.join(BACKDROPS)}")
         if problems:
             raise SunstageError("; ".join(problems))
         sky_mod.kelvin_rgb(self.kelvin)
@@ -203,7 +210,7 @@ def plan(config: SynthConfig, expression_names: tuple[str, ...]) -> list[Shot]:
         for name in _JITTER_EXPRESSIONS:
             if name in expression_names:
                 expression[expression_names.index(name)] = rng.uniform(0, config.expression_jitter)
-        if config.blink_every and i % config.blink_every == config.blink_every - 1:
+        if blinks(config, i):
             for name in ("eyeBlinkLeft", "eyeBlinkRight"):
                 if name in expression_names:
                     expression[expression_names.index(name)] = 1.0
@@ -279,6 +286,31 @@ def plan(config: SynthConfig, expression_names: tuple[str, ...]) -> list[Shot]:
         )  # fmt: skip
         counter += 1
     return shots
+
+
+def blinks(config: SynthConfig, frame: int) -> bool:
+    """Return whether training frame ``frame`` has its eyes shut."""
+    return bool(config.blink_every) and frame % config.blink_every == config.blink_every - 1
+
+
+def glares(config: SynthConfig, frame: int) -> bool:
+    """Return whether training frame ``frame`` has a clipped highlight painted on the face."""
+    return bool(config.glare_every) and frame % config.glare_every == config.glare_every // 2
+
+
+def _paint_glare(linear: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """Return ``linear`` with a blown-out highlight over the nose and the left cheek.
+
+    It stands in for what a real capture's glare frames show (a wet or oily sheen, a
+    reflection of the phone's screen): a patch several times brighter than white.
+    """
+    height = float(np.ptp(landmarks[:, 1]))
+    rows, cols = np.mgrid[: linear.shape[0], : linear.shape[1]] + 0.5
+    glow = np.zeros(linear.shape[:2])
+    for centre in (landmarks[30], 0.5 * (landmarks[30] + landmarks[2])):
+        distance2 = (cols - centre[0]) ** 2 + (rows - centre[1]) ** 2
+        glow += np.exp(-distance2 / (2 * (0.09 * height) ** 2))
+    return (linear + 6.0 * glow[..., None]).astype(linear.dtype)
 
 
 def _test(base: Shot, name: str, lighting: dict, seed: int) -> Shot:
@@ -383,15 +415,6 @@ def write_ply(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
     _atomic_write_bytes(path, header + verts.tobytes() + rows.tobytes())
 
 
-def _write_mask(path: Path, mask: np.ndarray) -> None:
-    import cv2
-
-    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(mask, np.uint8))
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    _atomic_write_bytes(path, encoded.tobytes())
-
-
 def _write_image(path: Path, srgb: np.ndarray, jpeg_quality: int) -> None:
     if path.suffix == ".png":
         write_png(path, srgb)
@@ -463,6 +486,7 @@ def synthesize(
     sun_dir = sky_mod.sun_direction(config.sun_elevation, config.sun_azimuth)
     sun_rgb = config.sun_irradiance * sky_mod.kelvin_rgb(config.kelvin)
     env, sky_note = capture_sky(config, sun_dir)
+    backdrop = backdrop_map(config.backdrop, config.seed)
 
     # Framing: the head (chin to crown) spans head_fraction of the image height.
     neutral = subject.vertices(model)
@@ -549,7 +573,7 @@ def synthesize(
             normals = np.asarray(vertex_normals(jnp.asarray(verts), model.faces))
             if is_train or shot.kind == "view":
                 buffers = jax_head.gbuffer(camera, verts)
-                _write_mask(out / mask_rel, buffers["mask"])
+                write_mask(out / mask_rel, buffers["mask"])
                 if is_train:
                     write_exr(gt / "normals" / f"{shot.name}.exr", buffers["normal"], half=True)
                     write_ply(gt / "meshes" / f"{shot.name}.ply", verts, faces)
@@ -557,6 +581,13 @@ def synthesize(
                 config, shot, light, camera, verts, normals, jax_head, mitsuba, sh9_from_env
             )
             if is_train:
+                if backdrop is not None:
+                    from sunstage.lightstage import env_background
+
+                    behind = (buffers["triangle_id"] < 0)[..., None]
+                    linear = np.where(behind, env_background(backdrop, camera), linear)
+                if glares(config, shot.frame):
+                    linear = _paint_glare(linear, landmarks)
                 linear = linear * shot.exposure
                 if config.noise > 0:
                     noise_rng = np.random.default_rng(
@@ -585,6 +616,7 @@ def synthesize(
                 {
                     "frame": shot.frame, "head_to_world": shot.head_to_world.tolist(),
                     "expression": weights, "exposure": shot.exposure,
+                    "blink": blinks(config, shot.frame), "glare": glares(config, shot.frame),
                     "mesh": f"ground_truth/meshes/{shot.name}.ply",
                     "normals": f"ground_truth/normals/{shot.name}.exr",
                 }
@@ -633,6 +665,26 @@ def synthesize(
         "render_s_median": float(np.median(times)) if times else None,
         "total_s": time.perf_counter() - start,
     }
+
+
+VIDEO_FPS = 10.0  # the frames' time_s step is 0.1 s
+
+
+def write_capture_video(capture: Path, name: str = "video.mp4") -> Path:
+    """Write a synthetic capture's rotation frames, in order, as ``capture/name`` (MP4).
+
+    Video frame ``i`` is training frame ``i``, at :data:`VIDEO_FPS`, so the capture's
+    ground truth (poses, masks, landmarks, which frames blink or glare) describes it.
+    """
+    from sunstage.capture import load_capture, read_linear_rgb
+    from sunstage.lightstage import write_video
+
+    capture = Path(capture)
+    frames = load_capture(capture).section("rotation")
+    path = capture / name
+    write_video(path, (linear_to_srgb(read_linear_rgb(f.root / f.file_path)) for f in frames),
+                fps=VIDEO_FPS)  # fmt: skip
+    return path
 
 
 def _npz_bytes(**arrays) -> bytes:
