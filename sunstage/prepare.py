@@ -219,8 +219,8 @@ def _reject(frames, points, indices, options) -> dict[int, str]:
         reasons[int(indices[i])] = "no face"
     if not has.any():
         return reasons
-    ear = eye_aspect_ratio(np.where(has[:, None, None], points, 1.0))
-    mar = mouth_aspect_ratio(np.where(has[:, None, None], points, 1.0))
+    ear, mar = np.full(len(frames), np.nan), np.full(len(frames), np.nan)
+    ear[has], mar[has] = eye_aspect_ratio(points[has]), mouth_aspect_ratio(points[has])
     sharpness = np.full(len(frames), np.nan)
     clipped = np.full(len(frames), np.nan)
     for i in np.flatnonzero(has):

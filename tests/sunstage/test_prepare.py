@@ -23,12 +23,16 @@ BLINK_EVERY, GLARE_EVERY = 11, 13
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
-    """A synthetic capture with a street behind the head, and its frames as video.mp4."""
+    """A synthetic capture with a street behind the head, and its frames as video.mp4.
+
+    Mitsuba renders it: dlib finds the JAX renderer's glossier faces less often and places
+    their landmarks about twice as far off (7.5 against 3.6 px, measured).
+    """
     from sunstage.synth.generate import config_for, synthesize, write_capture_video
 
     root = tmp_path_factory.mktemp("video_capture")
     config = config_for(
-        "standard", frames=N_FRAMES, size=256, renderer="sunstage", head_fraction=0.5,
+        "standard", frames=N_FRAMES, size=256, renderer="mitsuba", spp=16, head_fraction=0.5,
         backdrop="city", blink_every=BLINK_EVERY, glare_every=GLARE_EVERY, texture_size=256,
         olat=0, other_suns=0, other_skies=0, views=0,
     )  # fmt: skip
@@ -135,21 +139,41 @@ def test_imported_poses_are_used_as_they_are(source, tmp_path):
 
 @pytest.mark.skipif(not dlib_available(), reason="dlib (the [video] extra) is not installed")
 def test_dlib_landmarks_near_the_projected_truth(source, tmp_path):
+    """dlib's points against the built-in model's, in video pixels (the face ~75 px tall).
+
+    Scored on the 51 inner points (brows, nose, eyes, mouth). The jaw is left out: iBUG's
+    jaw points follow the face's silhouette, the model's are fixed vertices, and the two
+    differ by ~10 px on a turned head, whoever detects them.
+    """
     root, transforms, _ = source
-    focal = transforms["fl_x"]
-    options = PrepareOptions(frames=12, focal_px=focal, poses=root / "transforms.json")
+    options = PrepareOptions(frames=12, focal_px=transforms["fl_x"], poses=root / "transforms.json")
     report = prepare(root / "video.mp4", tmp_path / "out", options)
+    assert "landmarks" in report["timings"]
     capture = load_capture(tmp_path / "out")
     errors = []
     for frame, provenance in zip(capture.frames, capture.prepared["frames"], strict=True):
         x0, y0, side = provenance["crop"]
-        truth = np.asarray(transforms["frames"][provenance["video_frame"]]["sunstage"]["landmarks"])
-        truth = (truth - [x0, y0]) * 224 / side
-        errors.append(frame.landmarks - truth)
+        in_video = frame.landmarks * side / capture.intrinsics.width + [x0, y0]
+        truth = transforms["frames"][provenance["video_frame"]]["sunstage"]["landmarks"]
+        errors.append(in_video - np.asarray(truth))
     errors = np.asarray(errors)
-    inner = np.sqrt((errors[:, 17:] ** 2).sum(-1).mean())
-    assert report["frames_written"] >= 8
-    assert inner <= 4.0, inner
+    assert len(errors) >= 8
+
+    def rmse(points: slice) -> float:
+        return float(np.sqrt((errors[:, points] ** 2).sum(-1).mean()))
+
+    assert rmse(slice(17, 68)) <= 4.0
+    assert rmse(slice(27, 48)) <= 3.0  # nose and eyes, the best-defined points
+
+
+@pytest.mark.skipif(not dlib_available(), reason="dlib (the [video] extra) is not installed")
+def test_a_video_without_a_face_is_an_error(tmp_path):
+    from sunstage.lightstage import write_video
+
+    rng = np.random.default_rng(0)
+    write_video(tmp_path / "street.mp4", [rng.uniform(0, 1, (96, 96, 3)) for _ in range(4)])
+    with pytest.raises(SunstageError, match="no face was found"):
+        prepare(tmp_path / "street.mp4", tmp_path / "out")
 
 
 def test_bad_inputs_are_clear_errors(source, tmp_path):
