@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-BENCHMARKS = ("model", "render", "synth", "coarse", "photometric", "relight")
+BENCHMARKS = ("model", "render", "synth", "coarse", "photometric", "relight", "prepare")
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 

@@ -288,16 +288,23 @@ def _cameras(frames, points, indices, scale, full_size, options, progress):
     width, height = full_size
     if options.poses is not None:
         return _imported_cameras(options.poses, indices, full_size)
-    focal = options.focal_px or default_focal_px(width, height, options.focal_mm)
-    intrinsics = {"w": width, "h": height, "fl_x": focal, "fl_y": focal,
-                  "cx": width / 2, "cy": height / 2}  # fmt: skip
     from sunstage.rig import estimate_rig_rotations
 
+    focal = options.focal_px or default_focal_px(width, height, options.focal_mm)
     exclude = [_subject_region(f.shape[:2], p) for f, p in zip(frames, points, strict=True)]
     rig = estimate_rig_rotations(
         frames, focal * scale, focal * scale, width / 2 * scale, height / 2 * scale,
-        exclude, progress=progress,
+        exclude, calibrate_focal=options.focal_px is None, progress=progress,
     )  # fmt: skip
+    if options.focal_px is not None:
+        focal_source = "given (--focal-px)"
+    elif rig.loop_closed:
+        focal_source = f"calibrated from the closed turn ({options.focal_mm:g} mm assumed first)"
+    else:
+        focal_source = f"assumed: {options.focal_mm:g} mm equivalent (the turn did not close)"
+    focal *= rig.focal_scale
+    intrinsics = {"w": width, "h": height, "fl_x": focal, "fl_y": focal,
+                  "cx": width / 2, "cy": height / 2, "source": focal_source}  # fmt: skip
     has = np.isfinite(points).all(axis=(1, 2))
     eyes = (
         np.linalg.norm(points[has, 36:42].mean(axis=1) - points[has, 42:48].mean(axis=1), axis=-1)
@@ -357,6 +364,7 @@ def _imported_cameras(path: Path, indices: np.ndarray, full_size):
             "fl_y": float(data.get("fl_y", data["fl_x"])) * factor,
             "cx": float(data.get("cx", file_w / 2)) * factor,
             "cy": float(data.get("cy", file_h / 2)) * factor,
+            "source": f"imported from {path}",
         }
     except (KeyError, TypeError, ValueError) as error:
         raise SunstageError(
@@ -498,7 +506,8 @@ def _write(video: Path, out: Path, analysis: Analysis, chosen: list[int],
     dropped = {str(i): reason for i, reason in sorted(analysis.rejected.items())}
     return {"frames_written": len(records), "frames_analysed": len(analysis.indices),
             "dropped": dropped, "dropped_counts": _counts(analysis.rejected),
-            "cameras": analysis.camera_source}  # fmt: skip
+            "cameras": analysis.camera_source,
+            "focal_px": round(float(intr["fl_x"]), 3), "focal": intr["source"]}  # fmt: skip
 
 
 def _counts(rejected: dict) -> dict[str, int]:

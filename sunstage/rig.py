@@ -35,6 +35,7 @@ _HYPOTHESES = 512  # Kabsch hypotheses scored per pair
 _MIN_SPREAD = 10.0  # hypothesis pairs at least this many inlier thresholds apart
 _LOOP_WINDOW = 5  # frames at each end of the turn tried for loop closure
 _LOOP_TOLERANCE_DEG = 40.0  # close the loop when the chained yaw is this close to +-360
+_LOOP_CALIBRATION_DEG = 90.0  # ... or this close, when the focal length is to be calibrated
 _MIN_TURN_DEG = 20.0  # below this the turn axis is too poorly measured to define "up"
 
 # OpenCV camera axes -> OpenGL camera axes (and back): flip y and z.
@@ -50,7 +51,8 @@ class RigRotations:
     ``yaw_deg`` is ``(N,)``: the rotation about world +y (counter-clockwise seen from above) of
     each camera's horizontal viewing direction, unwrapped, ``yaw_deg[0] == 0``. ``inliers`` is
     ``(N-1,)``: RANSAC inliers of pair ``(i, i+1)``, 0 where that pair failed. ``failed_pairs``
-    lists those ``i``; each was bridged by matching over it.
+    lists those ``i``; each was bridged by matching over it. ``focal_scale`` is the factor
+    the given focal length was multiplied by (1 unless calibrated from the loop).
     """
 
     camera_to_world: np.ndarray
@@ -58,13 +60,15 @@ class RigRotations:
     inliers: np.ndarray
     loop_closed: bool
     failed_pairs: tuple[int, ...]
+    focal_scale: float = 1.0
 
 
 @dataclass(frozen=True)
 class _Features:
-    """One frame's features: ``(n, 3)`` unit bearings (OpenCV camera axes) and ``(n, 32)``
-    uint8 ORB descriptors."""
+    """One frame's features: ``(n, 2)`` pixels, ``(n, 3)`` unit bearings (OpenCV camera
+    axes) and ``(n, 32)`` uint8 ORB descriptors."""
 
+    pixels: np.ndarray
     bearings: np.ndarray
     descriptors: np.ndarray
 
@@ -77,6 +81,7 @@ def estimate_rig_rotations(
     cy: float,
     exclude: Sequence[np.ndarray] | None = None,
     *,
+    calibrate_focal: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> RigRotations:
     """Return each frame's camera rotation, estimated from background features.
@@ -88,29 +93,31 @@ def estimate_rig_rotations(
     in OpenCV camera axes lands at ``u = fx x / z + cx``, ``v = fy y / z + cy``. ``progress`` is
     called as ``progress(done, total)`` after each consecutive pair is resolved.
 
+    With ``calibrate_focal``, a turn that closes a loop also measures the focal length:
+    rotations estimated with a wrong one are scaled (by about the ratio of the true to the
+    assumed focal), so the chain fails to close by ~3.6 degrees per percent of error. The
+    scale of ``fx`` and ``fy`` that closes it is found (bounded to 0.6-1.6), then everything is
+    estimated again with it; ``focal_scale`` reports it.
+
     Raises SunstageError for bad inputs, and when two consecutive frames and the bridge over
     them both share too few background features.
     """
     grey, masks = _check_inputs(images, fx, fy, cx, cy, exclude)
-    count = len(grey)
-    intrinsics = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    inverse_k = np.linalg.inv(intrinsics)
-    # The inlier threshold as an angle: pixel errors scale with the focal length.
-    tolerance = _INLIER_PX / np.sqrt(fx * fy)
     detector = _detector()
-    features = [_detect(detector, g, m, inverse_k) for g, m in zip(grey, masks, strict=True)]
-
-    def match(a: int, b: int) -> tuple[np.ndarray, int]:
-        return _relative_rotation(features[a], features[b], tolerance, seed=a * count + b)
-
-    chain, inliers, failed = _chain(match, count, progress)
+    pixels = [_detect(detector, g, m) for g, m in zip(grey, masks, strict=True)]
+    # An unknown focal length can put the chained turn far from 360 degrees (~3.6 degrees
+    # per percent of error), so the loop is then sought more widely, among all end pairs.
+    loose = _LOOP_CALIBRATION_DEG if calibrate_focal else _LOOP_TOLERANCE_DEG
+    chain, inliers, failed, closing, pairs = _estimate(pixels, fx, fy, cx, cy, loose, progress)
+    scale = 1.0
+    if calibrate_focal and closing is not None:
+        scale = _focal_scale(pixels, pairs, closing, chain, fx, fy, cx, cy)
+        f_x, f_y = scale * fx, scale * fy
+        chain, inliers, failed, closing, _ = _estimate(
+            pixels, f_x, f_y, cx, cy, _LOOP_TOLERANCE_DEG, None
+        )
+    loop_closed = closing is not None
     up, turn_deg = _turn_axis(chain)
-    loop_closed = False
-    if abs(abs(turn_deg) - 360.0) <= _LOOP_TOLERANCE_DEG:
-        closed = _close_loop(chain, match)
-        if closed is not None:
-            chain, loop_closed = closed, True
-            up, turn_deg = _turn_axis(chain)
     if abs(turn_deg) < _MIN_TURN_DEG:
         up = _mean_camera_up(chain[:1])
     world_from_chain = _world_frame(chain[0], up)
@@ -121,7 +128,88 @@ def estimate_rig_rotations(
         inliers=inliers,
         loop_closed=loop_closed,
         failed_pairs=tuple(failed),
+        focal_scale=scale,
     )
+
+
+def _bearings(pixels: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    rays = np.column_stack([(pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy,
+                            np.ones(len(pixels))])  # fmt: skip
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _estimate(pixels, fx, fy, cx, cy, loop_tolerance_deg: float, progress):
+    """Chain and loop-close the rotations for one set of intrinsics.
+
+    ``pixels`` holds each frame's ``(pixels, descriptors)``. Returns ``(chain, inliers,
+    failed, closing, pairs)``: ``closing`` is the loop's ``(a, b, correspondences)`` or None;
+    ``pairs`` maps each matched ``(a, b)`` to its inlier correspondences ``(query, train)``.
+    """
+    count = len(pixels)
+    features = [
+        _Features(points, _bearings(points, fx, fy, cx, cy), descriptors)
+        for points, descriptors in pixels
+    ]
+    # The inlier threshold as an angle: pixel errors scale with the focal length.
+    tolerance = _INLIER_PX / np.sqrt(fx * fy)
+    pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def match(a: int, b: int) -> tuple[np.ndarray, int]:
+        rotation, inliers, correspondences = _relative_rotation(
+            features[a], features[b], tolerance, seed=a * count + b
+        )
+        if inliers:
+            pairs[(a, b)] = correspondences
+        return rotation, inliers
+
+    chain, inliers, failed = _chain(match, count, progress)
+    _, turn_deg = _turn_axis(chain)
+    closing = None
+    if abs(abs(turn_deg) - 360.0) <= loop_tolerance_deg:
+        tries = 3 if loop_tolerance_deg <= _LOOP_TOLERANCE_DEG else None
+        closed = _close_loop(chain, match, tries, loop_tolerance_deg)
+        if closed is not None:
+            chain, (a, b) = closed
+            closing = (a, b, pairs[(a, b)])
+    return chain, inliers, failed, closing, pairs
+
+
+def _focal_scale(pixels, pairs, closing, chain, fx, fy, cx, cy) -> float:
+    """Return the focal-length scale that best closes the loop (see ``calibrate_focal``).
+
+    For a trial scale, each matched consecutive pair's rotation is refitted (Kabsch) on its
+    inlier correspondences, with bearings from the scaled intrinsics; steps over failed pairs
+    keep their first estimate. The cost is the angle by which the chain misses the closing
+    pair's rotation.
+    """
+    from scipy.optimize import minimize_scalar
+
+    count = len(pixels)
+    steps = chain[1:] @ np.swapaxes(chain[:-1], 1, 2)  # fallback steps, chain world frame
+    a, b, (closing_query, closing_train) = closing
+
+    def miss(log_scale: float) -> float:
+        f_x, f_y = np.exp(log_scale) * fx, np.exp(log_scale) * fy
+
+        def fit(i: int, j: int, query: np.ndarray, train: np.ndarray) -> np.ndarray:
+            src = _bearings(pixels[i][0][query], f_x, f_y, cx, cy)
+            dst = _bearings(pixels[j][0][train], f_x, f_y, cx, cy)
+            return _kabsch(src[None], dst[None])[0]
+
+        trial = np.zeros((count, 3, 3))
+        trial[0] = np.eye(3)
+        for i in range(count - 1):
+            if (i, i + 1) in pairs:
+                trial[i + 1] = trial[i] @ fit(i, i + 1, *pairs[(i, i + 1)]).T
+            else:
+                trial[i + 1] = steps[i] @ trial[i]
+        closing_rotation = fit(a, b, closing_query, closing_train)
+        return float(Rotation.from_matrix(trial[b] @ closing_rotation @ trial[a].T).magnitude())
+
+    bound = np.log(1.6)
+    result = minimize_scalar(miss, bounds=(-bound, bound), method="bounded",
+                             options={"xatol": 1e-4})  # fmt: skip
+    return float(np.exp(result.x))
 
 
 def _check_inputs(images, fx, fy, cx, cy, exclude) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -170,8 +258,9 @@ def _detector():
     )
 
 
-def _detect(detector, grey: np.ndarray, mask: np.ndarray | None, inverse_k: np.ndarray):
-    """Detect features on an upscaled frame and return them as bearings in the original camera."""
+def _detect(detector, grey: np.ndarray, mask: np.ndarray | None):
+    """Detect features on an upscaled frame; return ``(pixels (n, 2), descriptors (n, 32))``
+    with pixels in the original frame."""
     size = (round(grey.shape[1] * _DETECT_SCALE), round(grey.shape[0] * _DETECT_SCALE))
     big = cv2.resize(grey, size, interpolation=cv2.INTER_LINEAR)
     if mask is not None:
@@ -180,18 +269,16 @@ def _detect(detector, grey: np.ndarray, mask: np.ndarray | None, inverse_k: np.n
         big_mask = None
     keypoints, descriptors = detector.detectAndCompute(big, big_mask)
     if descriptors is None:
-        return _Features(np.zeros((0, 3)), np.zeros((0, 32), np.uint8))
+        return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
     # OpenCV puts pixel centres at integers; DESIGN.md at +0.5. resize maps the upscaled
     # centre p to (p + 0.5) / scale - 0.5 in OpenCV terms, so our u is (p + 0.5) / scale.
     points = (np.array([k.pt for k in keypoints], np.float64) + 0.5) / _DETECT_SCALE
-    rays = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ inverse_k.T
-    return _Features(rays / np.linalg.norm(rays, axis=1, keepdims=True), descriptors)
+    return points, descriptors
 
 
-def _relative_rotation(
-    a: _Features, b: _Features, tolerance: float, seed: int
-) -> tuple[np.ndarray, int]:
-    """Return ``R_ab`` (bearings of ``a`` to those of ``b``, OpenCV axes) and its inlier count.
+def _relative_rotation(a: _Features, b: _Features, tolerance: float, seed: int):
+    """Return ``R_ab`` (bearings of ``a`` to those of ``b``, OpenCV axes), its inlier count
+    and the inliers' feature indices ``(query in a, train in b)``.
 
     OpenCV has no rotation-only robust estimator (findHomography fits 8 degrees of freedom and
     needs 4-point samples), so RANSAC is written here. With a large face in the frame only a
@@ -203,8 +290,9 @@ def _relative_rotation(
     matches that failed the ratio test in repetitive facades) and refitted on those until they
     settle. Returns the identity and 0 inliers when fewer than MIN_INLIERS support it.
     """
+    none = (np.eye(3), 0, (np.zeros(0, np.int64), np.zeros(0, np.int64)))
     if len(a.bearings) < _NEIGHBOURS or len(b.bearings) < _NEIGHBOURS:
-        return np.eye(3), 0
+        return none
     knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=_NEIGHBOURS)
     neighbours = np.array([[m.trainIdx for m in row] for row in knn], np.int64)  # (n, k)
     distances = np.array([[m.distance for m in row] for row in knn])
@@ -212,12 +300,12 @@ def _relative_rotation(
     candidates = np.argsort(ratio)[:_CANDIDATES]
     candidates = candidates[ratio[candidates] < _RATIO]
     if len(candidates) < MIN_INLIERS:
-        return np.eye(3), 0
+        return none
     src = a.bearings[candidates]
     dst = b.bearings[neighbours[candidates, 0]]
     hypotheses = _consistent_pairs(src, dst, tolerance, np.random.default_rng(seed))
     if len(hypotheses) == 0:
-        return np.eye(3), 0
+        return none
     rotations = _kabsch(src[hypotheses], dst[hypotheses])  # (M, 3, 3)
     # |dst - R src| < tolerance  <=>  dst . R src > 1 - tolerance^2 / 2, for unit vectors.
     cos_tolerance = 1.0 - tolerance**2 / 2
@@ -235,7 +323,7 @@ def _relative_rotation(
         train = neighbours[query, np.argmax(hit[query], axis=1)]  # the nearest descriptor
         rotation = _kabsch(a.bearings[query][None], b.bearings[train][None])[0]
     count = len(np.unique(train)) if len(query) >= MIN_INLIERS else 0
-    return (rotation, count) if count >= MIN_INLIERS else (np.eye(3), 0)
+    return (rotation, count, (query, train)) if count >= MIN_INLIERS else none
 
 
 def _consistent_pairs(src: np.ndarray, dst: np.ndarray, tolerance: float, rng) -> np.ndarray:
@@ -349,11 +437,14 @@ def _mean_camera_up(chain: np.ndarray) -> np.ndarray:
     return up / np.linalg.norm(up)
 
 
-def _close_loop(chain: np.ndarray, match) -> np.ndarray | None:
-    """Return the chain corrected by a loop closure between its ends, or None if none holds.
+def _close_loop(
+    chain: np.ndarray, match, tries: int | None, tolerance_deg: float
+) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """Return the chain corrected by a loop closure between its ends and the closing pair
+    ``(a, b)``, or None if none holds.
 
     Pairs of one of the last and one of the first frames are tried nearest first (by the
-    chained rotation between them); the best-supported of the first three that match gives
+    chained rotation between them); the best-supported of the first ``tries`` (None: all) gives
     the closing rotation. Its disagreement with the chain, a world-frame rotation ``D``, is
     spread along the chain: frame ``i`` is turned by ``D^w_i`` with ``w_i`` the fraction of
     the chain's cumulative rotation angle between the two frames reached at ``i``.
@@ -366,7 +457,7 @@ def _close_loop(chain: np.ndarray, match) -> np.ndarray | None:
         for b in range(window)
     ]
     found = []
-    for _, a, b in sorted(candidates)[:3]:
+    for _, a, b in sorted(candidates)[:tries]:
         rotation, inliers = match(a, b)
         if inliers:
             found.append((inliers, a, b, rotation))
@@ -375,11 +466,11 @@ def _close_loop(chain: np.ndarray, match) -> np.ndarray | None:
     _, a, b, rotation = max(found, key=lambda f: f[0])
     # Pair (a, b) says chain[a] = chain[b] @ R_ab; D moves the chained chain[a] there.
     correction = Rotation.from_matrix(chain[b] @ rotation @ chain[a].T).as_rotvec()
-    if np.degrees(np.linalg.norm(correction)) > _LOOP_TOLERANCE_DEG:
+    if np.degrees(np.linalg.norm(correction)) > tolerance_deg:
         return None
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(_increments(chain), axis=1))])
     weight = np.clip((travelled - travelled[b]) / (travelled[a] - travelled[b]), 0.0, 1.0)
-    return Rotation.from_rotvec(weight[:, None] * correction).as_matrix() @ chain
+    return Rotation.from_rotvec(weight[:, None] * correction).as_matrix() @ chain, (a, b)
 
 
 def _world_frame(first: np.ndarray, up: np.ndarray) -> np.ndarray:

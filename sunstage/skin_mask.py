@@ -66,9 +66,31 @@ def skin_mask(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np
     """Return the ``(H, W)`` uint8 mask (255 skin, 128 ignore, 0 background) of one frame.
 
     ``rgb`` is ``(H, W, 3)`` uint8 and ``points`` its ``(68, 2)`` landmarks in pixels.
+    """
+    import cv2
+
+    skin = skin_region(rgb, points, iterations=iterations)
+    outline = face_outline(points)
+    size = float(np.ptp(outline, axis=0).max())
+    mask = np.where(skin, MASK_SKIN, MASK_BACKGROUND).astype(np.uint8)
+    band = max(1, round(0.01 * size))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
+    # Outward only: the skin side of the cut stays skin, the pixels beyond it mix both.
+    edge = (cv2.dilate(skin.astype(np.uint8), kernel) > 0) & ~skin
+    mask[edge] = MASK_IGNORE
+    face = np.zeros(skin.shape, np.uint8)
+    cv2.fillPoly(face, [_int_points(outline)], 1)
+    mask[feature_regions(points, skin.shape) & (face > 0)] = MASK_IGNORE
+    return mask
+
+
+def skin_region(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np.ndarray:
+    """Return ``(H, W)`` bool: the pixels GrabCut assigns to the face's skin.
+
     GrabCut is seeded: certain skin is the landmark face shrunk toward its centre minus
-    eyes, brows and mouth; probable skin the face outline with the forehead; probable
-    background a wide margin around it (ears, neck, hair); certain background the rest.
+    eyes, brows and mouth; probable skin the face outline with the forehead (eyes and
+    mouth included, for the colour model to decide); probable background a wide margin
+    around it (ears, neck, hair); certain background the rest.
     """
     import cv2
 
@@ -119,18 +141,7 @@ def skin_mask(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np
         label = cv2.resize(label, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
     skin = np.zeros((height, width), bool)
     skin[y0:y1, x0:x1] = label > 0
-    skin = _largest_component(skin)
-
-    mask = np.where(skin, MASK_SKIN, MASK_BACKGROUND).astype(np.uint8)
-    band = max(1, round(0.01 * size))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
-    # Outward only: the skin side of the cut stays skin, the pixels beyond it mix both.
-    edge = (cv2.dilate(skin.astype(np.uint8), kernel) > 0) & ~skin
-    mask[edge] = MASK_IGNORE
-    face = np.zeros((height, width), np.uint8)
-    cv2.fillPoly(face, [_int_points(outline)], 1)
-    mask[features & (face > 0)] = MASK_IGNORE
-    return mask
+    return _largest_component(skin)
 
 
 def _largest_component(mask: np.ndarray) -> np.ndarray:

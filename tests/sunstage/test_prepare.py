@@ -58,8 +58,9 @@ def _wrapped(degrees: np.ndarray) -> np.ndarray:
 def prepared(source, tmp_path_factory):
     root, _, _ = source
     out = tmp_path_factory.mktemp("prepared")
-    focal = json.loads((root / "transforms.json").read_text())["fl_x"]
-    options = PrepareOptions(frames=24, landmarks=root / "landmarks.json", focal_px=focal)
+    # No focal length given: the default 26 mm is ~14% short here, and the closed turn
+    # calibrates it.
+    options = PrepareOptions(frames=24, landmarks=root / "landmarks.json")
     report = prepare(root / "video.mp4", out, options)
     return out, report
 
@@ -86,6 +87,8 @@ def test_prepare_recovers_frames_masks_and_rig_yaw(source, prepared):
         )
         yaw_error.append(_yaw_of(frame.camera_to_world) - _yaw_of(source_frame["transform_matrix"]))
     assert min(ious) >= 0.9, np.round(ious, 3)
+    assert report["focal"].startswith("calibrated")
+    assert report["focal_px"] == pytest.approx(transforms["fl_x"], rel=0.01)
     offset = np.degrees(np.angle(np.mean(np.exp(1j * np.radians(yaw_error)))))
     assert np.abs(_wrapped(np.asarray(yaw_error) - offset)).max() <= 3.0
     # Frames are spread over the turn by yaw.

@@ -120,6 +120,23 @@ def test_full_turn_narrow_crop_closes_the_loop():
     assert calls[-1] == (71, 71)
 
 
+@pytest.mark.parametrize("error", [0.85, 1.2])
+def test_a_closed_turn_calibrates_a_wrong_focal_length(error):
+    images, exclude, truth, focal = _selfie(48, -360.0, size=224, focal_ratio=0.9, seed=2)
+    wrong = error * focal
+    result = estimate_rig_rotations(
+        images, wrong, wrong, 112.0, 112.0, exclude, calibrate_focal=True
+    )
+    assert result.loop_closed
+    assert result.focal_scale * wrong == pytest.approx(focal, rel=0.01)
+    _check_turn(result, truth, 48)
+    # Without calibration the loop closure hides much of the error, but not all of it.
+    plain = estimate_rig_rotations(images, wrong, wrong, 112.0, 112.0, exclude)
+    assert plain.focal_scale == 1.0
+    worst = np.abs(_errors(result, truth)[0]).max()
+    assert np.abs(_errors(plain, truth)[0]).max() > 3 * worst
+
+
 def test_full_turn_wide_crop_clockwise():
     images, exclude, truth, focal = _selfie(48, -360.0, size=224, focal_ratio=0.9, seed=2)
     result = estimate_rig_rotations(images, focal, focal, 112.0, 112.0, exclude)

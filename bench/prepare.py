@@ -1,0 +1,189 @@
+"""Benchmark ``sunstage prepare`` on a synthetic selfie video against its ground truth.
+
+The video is a synthetic capture rendered by Mitsuba with a street scene behind the head,
+blinks and painted glare frames, encoded as MP4 by OpenCV (full: 120 frames at 384², the
+head half the frame height; quick: 48 frames at 256²). ``prepare`` runs three ways:
+
+- ``dlib``: landmarks from dlib (when the ``[video]`` extra is installed), no focal length
+  given (the default 26 mm equivalent, ~14% short here, calibrated from the closed turn);
+- ``given_landmarks``: the projected true landmarks as a JSON file, focal calibrated;
+- ``known_focal``: as ``given_landmarks`` with the true focal length passed.
+
+Per run: skin-mask IoU against the true masks (the truth's ignore pixels not scored),
+rig yaw error after removing a global offset, landmark RMSE in video pixels (inner 51
+points, all 68, and by group), which injected blink and glare frames were dropped and
+which other frames were, the frames written and the seconds per stage. Then the coarse
+fit runs on the ``dlib`` capture (else ``given_landmarks``) and its landmark RMSE and
+mask IoU are reported, to show the prepared capture fits. Writes ``prepare.json`` and
+``prepare.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+TARGETS = {"mask_iou_min": 0.9, "yaw_error_deg_max": 3.0, "landmark_rmse_px": 4.0}
+GROUPS = {"jaw": (0, 17), "brows": (17, 27), "nose": (27, 36), "eyes": (36, 48),
+          "mouth": (48, 68), "inner": (17, 68), "all": (0, 68)}  # fmt: skip
+
+
+def _capture(quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
+    from sunstage.synth.generate import config_for, synthesize, write_capture_video
+
+    if quick:
+        name, frames, size, blink, glare = "video-quick", 48, 256, 11, 13
+    else:
+        name, frames, size, blink, glare = "video", 120, 384, 23, 29
+    folder = out_dir / "captures" / name
+    config = config_for(
+        "standard", frames=frames, size=size, renderer="mitsuba", spp=16, head_fraction=0.5,
+        backdrop="city", blink_every=blink, glare_every=glare, texture_size=512,
+        olat=0, other_suns=0, other_skies=0, views=0,
+    )  # fmt: skip
+    if not (folder / "video.mp4").is_file():
+        synthesize(config, folder)
+        write_capture_video(folder)
+    return folder
+
+
+def _yaw(camera_to_world) -> float:
+    forward = -np.asarray(camera_to_world)[:3, 2]
+    return float(np.degrees(np.arctan2(-forward[0], -forward[2])))
+
+
+def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
+    """Return the accuracy of one prepared capture against the source's ground truth."""
+    import cv2
+
+    from sunstage.capture import load_capture
+    from sunstage.prepare import _crop
+    from sunstage.skin_mask import skin_iou
+
+    transforms = json.loads((source / "transforms.json").read_text())
+    truth = json.loads((source / "ground_truth" / "scene.json").read_text())
+    capture = load_capture(out)
+    size = capture.intrinsics.width
+    ious, yaw_error, errors = [], [], []
+    for frame, provenance in zip(capture.frames, capture.prepared["frames"], strict=True):
+        record = transforms["frames"][provenance["video_frame"]]
+        mask = cv2.imread(str(source / record["mask_path"]), cv2.IMREAD_GRAYSCALE)
+        ious.append(skin_iou(frame.mask(), _crop(mask, provenance["crop"], size, nearest=True)))
+        yaw_error.append(_yaw(frame.camera_to_world) - _yaw(record["transform_matrix"]))
+        x0, y0, side = provenance["crop"]
+        in_video = frame.landmarks * side / size + [x0, y0]
+        errors.append(in_video - np.asarray(record["sunstage"]["landmarks"]))
+    yaw_error = np.asarray(yaw_error)
+    offset = np.degrees(np.angle(np.mean(np.exp(1j * np.radians(yaw_error)))))
+    yaw_residual = (yaw_error - offset + 180.0) % 360.0 - 180.0
+    errors = np.asarray(errors)
+    rmse = {name: round(float(np.sqrt((errors[:, a:b] ** 2).sum(-1).mean())), 3)
+            for name, (a, b) in GROUPS.items()}  # fmt: skip
+    dropped = {int(k): v for k, v in report["dropped"].items()}
+    injected = {r["frame"]: ("blink" if r["blink"] else "glare")
+                for r in truth["frames"] if r["blink"] or r["glare"]}  # fmt: skip
+    caught = [i for i in injected if i in dropped]
+    return {
+        "frames_written": report["frames_written"],
+        "frames_analysed": report["frames_analysed"],
+        "mask_iou": {"min": round(min(ious), 4), "median": round(float(np.median(ious)), 4)},
+        "yaw_error_deg": {"max": round(float(np.abs(yaw_residual).max()), 3),
+                          "median": round(float(np.median(np.abs(yaw_residual))), 3)},
+        "landmark_rmse_video_px": rmse,
+        "focal_px": report["focal_px"],
+        "focal": report["focal"],
+        "rejection": {"injected": len(injected), "caught": len(caught),
+                      "reasons_for_injected": {str(i): dropped.get(i, "kept") for i in injected},
+                      "other_frames_dropped": {str(i): why for i, why in dropped.items()
+                                               if i not in injected}},
+        "timings_s": {k: round(v, 2) for k, v in report["timings"].items()},
+        "per_frame": {"yaw_residual_deg": yaw_residual.round(3).tolist(),
+                      "mask_iou": np.round(ious, 4).tolist()},
+    }  # fmt: skip
+
+
+def _coarse(capture: pathlib.Path, out_dir: pathlib.Path) -> dict:
+    fit = out_dir / "prepare_runs" / "coarse_fit"
+    shutil.rmtree(fit, ignore_errors=True)
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(fit),
+         "--stage", "coarse"], check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    metrics = json.loads((fit / "coarse" / "metrics.json").read_text())
+    return {
+        "capture": capture.name,
+        "seconds": round(time.perf_counter() - start, 1),
+        "landmark_rmse_px_median": metrics["landmark_rmse_px"]["median"],
+        "mask_iou_median": metrics["mask_iou"]["median"],
+    }
+
+
+def run(quick: bool, out_dir: pathlib.Path) -> dict:
+    """Return the measurements and write them to ``out_dir/prepare.json``."""
+    from sunstage.io import write_json
+    from sunstage.landmarks import dlib_available
+    from sunstage.prepare import PrepareOptions, prepare
+
+    source = _capture(quick, out_dir)
+    transforms = json.loads((source / "transforms.json").read_text())
+    landmarks = source / "landmarks.json"
+    points = {str(i): f["sunstage"]["landmarks"] for i, f in enumerate(transforms["frames"])}
+    landmarks.write_text(json.dumps(points))
+    keep = 24 if quick else 48
+    focal = transforms["fl_x"]
+    runs = {
+        "given_landmarks": PrepareOptions(frames=keep, landmarks=landmarks),
+        "known_focal": PrepareOptions(frames=keep, landmarks=landmarks, focal_px=focal),
+    }
+    if dlib_available():
+        runs = {"dlib": PrepareOptions(frames=keep), **runs}
+    results = {}
+    for name, options in runs.items():
+        out = out_dir / "prepare_runs" / name
+        shutil.rmtree(out, ignore_errors=True)
+        report = prepare(source / "video.mp4", out, options)
+        results[name] = _score(source, out, report)
+    first = next(iter(runs))
+    result = {
+        "video": {"frames": len(transforms["frames"]), "size": transforms["w"],
+                  "focal_px": focal, "renderer": "mitsuba", "quick": quick},
+        "targets": TARGETS,
+        "runs": results,
+        "coarse_fit_on_prepared": _coarse(out_dir / "prepare_runs" / first, out_dir),
+        "dlib_installed": dlib_available(),
+    }  # fmt: skip
+    write_json(out_dir / "prepare.json", result)
+    _chart(results, out_dir / "prepare.png")
+    return {k: v for k, v in result.items() if k != "runs"} | {
+        "runs": {n: {k: v for k, v in r.items() if k != "per_frame"} for n, r in results.items()}
+    }
+
+
+def _chart(results: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sunstage.io import write_bytes_from_figure
+
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, result in results.items():
+        left.plot(result["per_frame"]["yaw_residual_deg"], marker=".", label=name)
+        right.plot(result["per_frame"]["mask_iou"], marker=".", label=name)
+    left.axhline(3.0, color="grey", lw=0.8, ls="--")
+    left.axhline(-3.0, color="grey", lw=0.8, ls="--")
+    left.set(title="rig yaw error after a global offset", xlabel="written frame", ylabel="deg")
+    right.axhline(0.9, color="grey", lw=0.8, ls="--")
+    right.set(title="skin-mask IoU", xlabel="written frame")
+    left.legend(fontsize=8)
+    figure.tight_layout()
+    write_bytes_from_figure(path, figure)
+    plt.close(figure)
