@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,7 +96,9 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
     """Turn ``video`` into a capture folder ``out``; return the report (also in prepare.json).
 
     ``progress(stage, done, total)`` is called as work proceeds. ``out`` must be new, empty
-    or an earlier ``prepare`` output (which is replaced).
+    or an earlier ``prepare`` output, which is replaced only once the new one is complete:
+    everything is written to a hidden sibling folder first, so an interrupted or failed run
+    leaves ``out`` as it was.
     """
     from sunstage.video import iter_frames, video_info
 
@@ -146,7 +149,9 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
 
     chosen, gaps = _select(analysis, options)
     tick_start = time.perf_counter()
-    report = _write(video, out, analysis, chosen, options, tick("writing"))
+    work = out.parent / f".{out.name}.partial"
+    shutil.rmtree(work, ignore_errors=True)
+    report = _write(video, work, analysis, chosen, options, tick("writing"))
     timings["write"] = time.perf_counter() - tick_start
     timings["total"] = time.perf_counter() - start
     report.update(
@@ -157,7 +162,8 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
         options={k: (str(v) if isinstance(v, Path) else v)
                  for k, v in dataclasses.asdict(options).items()},
     )  # fmt: skip
-    write_json(out / _REPORT, report)
+    write_json(work / _REPORT, report)
+    _replace(work, out)
     return report
 
 
@@ -168,6 +174,16 @@ def _check_out(out: Path) -> None:
         raise SunstageError(
             f"{out} exists and is not an earlier 'sunstage prepare' output; pass a new folder"
         )
+
+
+def _replace(work: Path, out: Path) -> None:
+    """Move the finished ``work`` folder to ``out``, removing an earlier output there."""
+    old = out.parent / f".{out.name}.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        out.rename(old)
+    work.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _count_frames(video: Path) -> int:

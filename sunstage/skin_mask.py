@@ -72,7 +72,10 @@ def skin_mask(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np
     skin = skin_region(rgb, points, iterations=iterations)
     outline = face_outline(points)
     size = float(np.ptp(outline, axis=0).max())
-    mask = np.where(skin, MASK_SKIN, MASK_BACKGROUND).astype(np.uint8)
+    person = person_region(rgb, points, skin, iterations=iterations)
+    # Hair, clothes and whatever else of the person is not skin: neither skin nor background.
+    mask = np.where(skin, MASK_SKIN, np.where(person, MASK_IGNORE, MASK_BACKGROUND))
+    mask = mask.astype(np.uint8)
     band = max(1, round(0.01 * size))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
     # Outward only: the skin side of the cut stays skin, the pixels beyond it mix both.
@@ -82,6 +85,54 @@ def skin_mask(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np
     cv2.fillPoly(face, [_int_points(outline)], 1)
     mask[feature_regions(points, skin.shape) & (face > 0)] = MASK_IGNORE
     return mask
+
+
+def person_region(
+    rgb: np.ndarray, points: np.ndarray, skin: np.ndarray, *, iterations: int = 4
+) -> np.ndarray:
+    """Return ``(H, W)`` bool: the person (skin, hair, neck, clothes) against the background.
+
+    A second GrabCut, seeded with ``skin`` as certain foreground, an ellipse around the
+    face (room for hair) and the body below the chin as probable foreground, a wider ring as
+    probable background and the rest as background. Only pixels outside it are labelled
+    background, so that what later tools take for scenery (the capture's panorama, the
+    phone's rotation) holds none of the person.
+    """
+    import cv2
+
+    height, width = skin.shape
+    outline = face_outline(points)
+    centre = 0.5 * (outline.min(axis=0) + outline.max(axis=0))
+    half = 0.5 * np.ptp(outline, axis=0)
+    seeds = np.full((height, width), cv2.GC_BGD, np.uint8)
+
+    def ellipse(scale: float, value: int, lift: float = 0.0) -> None:
+        middle = (round(centre[0]), round(centre[1] - lift * half[1]))
+        axes = (round(scale * half[0]), round(scale * half[1]))
+        cv2.ellipse(seeds, middle, axes, 0, 0, 360, value, -1)
+
+    ellipse(2.2, cv2.GC_PR_BGD)
+    ellipse(1.45, cv2.GC_PR_FGD, lift=0.15)
+    chin = points[8]
+    x0, x1 = round(chin[0] - 1.2 * half[0]), round(chin[0] + 1.2 * half[0])
+    cv2.rectangle(seeds, (x0, round(chin[1])), (x1, height), cv2.GC_PR_FGD, -1)
+    seeds[skin] = cv2.GC_FGD
+    background_model = np.zeros((1, 65), np.float64)
+    foreground_model = np.zeros((1, 65), np.float64)
+    scale = min(1.0, 256.0 / max(height, width))
+    image, small = rgb, seeds
+    if scale < 1.0:
+        size = (round(width * scale), round(height * scale))
+        image = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        small = cv2.resize(seeds, size, interpolation=cv2.INTER_NEAREST)
+    cv2.grabCut(
+        cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR), small, None,
+        background_model, foreground_model, iterations, cv2.GC_INIT_WITH_MASK,
+    )  # fmt: skip
+    label = np.isin(small, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8)
+    if scale < 1.0:
+        label = cv2.resize(label, (width, height), interpolation=cv2.INTER_NEAREST)
+    return _largest_component(label > 0) | skin
 
 
 def skin_region(rgb: np.ndarray, points: np.ndarray, *, iterations: int = 4) -> np.ndarray:

@@ -70,7 +70,7 @@ def test_prepare_recovers_frames_masks_and_rig_yaw(source, prepared):
     out, report = prepared
     capture = load_capture(out)
     assert len(capture.frames) == report["frames_written"] >= 20
-    ious, yaw_error = [], []
+    ious, yaw_error, background = [], [], []
     for frame, provenance in zip(capture.frames, capture.prepared["frames"], strict=True):
         k = provenance["video_frame"]
         source_frame = transforms["frames"][k]
@@ -82,11 +82,13 @@ def test_prepare_recovers_frames_masks_and_rig_yaw(source, prepared):
         written = cv2.cvtColor(cv2.imread(str(out / frame.file_path)), cv2.COLOR_BGR2RGB)
         assert np.abs(written.astype(float) - expected).mean() < 6.0
         truth_mask = cv2.imread(str(root / source_frame["mask_path"]), cv2.IMREAD_GRAYSCALE)
-        ious.append(
-            skin_iou(frame.mask(), _crop(truth_mask, provenance["crop"], 224, nearest=True))
-        )
+        truth_mask = _crop(truth_mask, provenance["crop"], 224, nearest=True)
+        ious.append(skin_iou(frame.mask(), truth_mask))
+        # What the mask calls background (panoramas are made of it) is background.
+        background.append((truth_mask[frame.mask() == 0] == 0).mean())
         yaw_error.append(_yaw_of(frame.camera_to_world) - _yaw_of(source_frame["transform_matrix"]))
     assert min(ious) >= 0.9, np.round(ious, 3)
+    assert min(background) >= 0.9, np.round(background, 3)
     assert report["focal"].startswith("calibrated")
     assert report["focal_px"] == pytest.approx(transforms["fl_x"], rel=0.01)
     offset = np.degrees(np.angle(np.mean(np.exp(1j * np.radians(yaw_error)))))
@@ -125,6 +127,21 @@ def test_blurred_frames_are_rejected(source):
     options = PrepareOptions(blink_ratio=0.0, glare_fraction=1.0)
     reasons = _reject(frames, points, np.arange(12), options)
     assert sorted(k for k, why in reasons.items() if why.startswith("blur")) == [3, 7]
+
+
+def test_open_mouth_frames_are_rejected(source):
+    root, transforms, _ = source
+    frames = [
+        cv2.cvtColor(cv2.imread(str(root / f["file_path"])), cv2.COLOR_BGR2RGB)
+        for f in transforms["frames"][:8]
+    ]
+    points = np.array([f["sunstage"]["landmarks"] for f in transforms["frames"][:8]])
+    # Frame 2's inner lips part by half the mouth's width.
+    width = np.linalg.norm(points[2, 64] - points[2, 60])
+    points[2, 65:68, 1] += 0.25 * width
+    points[2, 61:64, 1] -= 0.25 * width
+    reasons = _reject(frames, points, np.arange(8), PrepareOptions(glare_fraction=1.0))
+    assert list(reasons) == [2] and reasons[2].startswith("mouth open")
 
 
 def test_imported_poses_are_used_as_they_are(source, tmp_path):
@@ -203,6 +220,20 @@ def test_bad_inputs_are_clear_errors(source, tmp_path):
                 PrepareOptions(landmarks=few, poses=root / "transforms.json"))  # fmt: skip
     with pytest.raises(SunstageError, match="--frames"):
         prepare(root / "video.mp4", tmp_path / "e", PrepareOptions(frames=1))
+
+
+def test_a_rerun_replaces_the_output_only_once_it_is_complete(source, tmp_path):
+    root, _, _ = source
+    out = tmp_path / "out"
+    given = dict(landmarks=root / "landmarks.json", poses=root / "transforms.json")
+    prepare(root / "video.mp4", out, PrepareOptions(frames=12, **given))
+    before = (out / "transforms.json").read_bytes()
+    with pytest.raises(SunstageError, match="usable frames"):
+        prepare(root / "video.mp4", out, PrepareOptions(frames=12, min_frames=999, **given))
+    assert (out / "transforms.json").read_bytes() == before
+    prepare(root / "video.mp4", out, PrepareOptions(frames=8, **given))
+    assert len(list((out / "frames").iterdir())) == len(load_capture(out).frames) == 8
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
 
 
 def test_cli_reports_what_it_dropped(source, tmp_path):
