@@ -117,15 +117,20 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
 
     decode = tick("decoding")
     frames, indices, times = [], [], []
-    for index, time_s, rgb in iter_frames(
-        video, keep=lambda i: i % stride == 0, max_side=options.analysis_side
-    ):
+    decoded = [0]  # container frame counts are estimates; this one is exact
+
+    def keep(i: int) -> bool:
+        decoded[0] = i + 1
+        return i % stride == 0
+
+    for index, time_s, rgb in iter_frames(video, keep=keep, max_side=options.analysis_side):
         frames.append(rgb)
         indices.append(index)
         times.append(time_s)
         if decode:
             decode(len(frames), max(1, count // stride))
     indices, times = np.asarray(indices), np.asarray(times)
+    count = decoded[0]
     full_height, full_width = info.height, info.width
     if frames[0].shape[:2] != (full_height, full_width):
         full_height, full_width = _full_size(video)
@@ -133,7 +138,7 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
     timings["decode"] = time.perf_counter() - start
 
     tick_start = time.perf_counter()
-    points = _landmarks(frames, indices, count, scale, options, tick("landmarks"))
+    points, landmark_summary = _landmarks(frames, indices, count, scale, options, tick("landmarks"))
     timings["landmarks"] = time.perf_counter() - tick_start
 
     tick_start = time.perf_counter()
@@ -142,8 +147,9 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
 
     tick_start = time.perf_counter()
     cameras, yaw, intrinsics, source = _cameras(
-        frames, points * scale, indices, scale, (full_width, full_height), options, tick("cameras")
-    )
+        frames, points * scale, indices, scale, (full_width, full_height), count, options,
+        tick("cameras"),
+    )  # fmt: skip
     timings["cameras"] = time.perf_counter() - tick_start
     analysis = Analysis(indices, times, scale, points, rejected, cameras, yaw, intrinsics, source)
 
@@ -159,6 +165,7 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
                "fps": info.fps, "frames": count, "rotation_deg": info.rotation_deg,
                "analysed_every": stride},
         yaw_range_deg=float(np.ptp(yaw)), selection_gaps=gaps, timings=timings,
+        landmarks=landmark_summary,
         options={k: (str(v) if isinstance(v, Path) else v)
                  for k, v in dataclasses.asdict(options).items()},
     )  # fmt: skip
@@ -204,18 +211,24 @@ def _full_size(video: Path) -> tuple[int, int]:
 # Landmarks and rejection
 
 
-def _landmarks(frames, indices, count, scale, options, progress) -> np.ndarray:
-    """Return ``(N, 68, 2)`` landmarks in full-resolution video pixels."""
+def _landmarks(frames, indices, count, scale, options, progress) -> tuple[np.ndarray, dict]:
+    """Return ``(N, 68, 2)`` landmarks in full-resolution video pixels and a summary (where
+    they came from, in how many frames a detector found the face, and more than one)."""
     from sunstage.landmarks import detect_landmarks, read_landmarks
 
     if options.landmarks is not None:
-        points = read_landmarks(options.landmarks, count).points[indices]
+        found = read_landmarks(options.landmarks, count)
+        points, detected, faces = (a[indices] for a in (found.points, found.detected, found.faces))
     else:
-        points = detect_landmarks(frames, upsample=options.upsample, progress=progress).points
-        points = points / scale
+        found = detect_landmarks(frames, upsample=options.upsample, progress=progress)
+        points, detected, faces = found.points / scale, found.detected, found.faces
     if not np.isfinite(points).all(axis=(1, 2)).any():
         raise SunstageError("no analysed frame has landmarks; a face must be visible")
-    return points
+    has = np.isfinite(points).all(axis=(1, 2))
+    summary = {"source": found.source, "detected_frames": int(detected.sum()),
+               "box_interpolated_frames": int((~detected & has).sum()),
+               "frames_with_several_faces": int((faces > 1).sum())}  # fmt: skip
+    return points, summary
 
 
 def _reject(frames, points, indices, options) -> dict[int, str]:
@@ -296,14 +309,14 @@ def _neighbour_median(values: np.ndarray, radius: int = 5) -> np.ndarray:
 # Cameras
 
 
-def _cameras(frames, points, indices, scale, full_size, options, progress):
+def _cameras(frames, points, indices, scale, full_size, len_video, options, progress):
     """Return ``(camera_to_world (N, 4, 4), yaw_deg (N,), intrinsics, source)``; the
     intrinsics are those of the full-resolution upright video frame."""
     from sunstage.video import default_focal_px
 
     width, height = full_size
     if options.poses is not None:
-        return _imported_cameras(options.poses, indices, full_size)
+        return _imported_cameras(options.poses, indices, full_size, len_video)
     from sunstage.rig import estimate_rig_rotations
 
     focal = options.focal_px or default_focal_px(width, height, options.focal_mm)
@@ -351,7 +364,7 @@ def _subject_region(shape, points: np.ndarray) -> np.ndarray:
     return out > 0
 
 
-def _imported_cameras(path: Path, indices: np.ndarray, full_size):
+def _imported_cameras(path: Path, indices: np.ndarray, full_size, len_video: int):
     """Cameras from a nerfstudio ``transforms.json`` with one frame per video frame."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -362,10 +375,10 @@ def _imported_cameras(path: Path, indices: np.ndarray, full_size):
     records = data.get("frames") if isinstance(data, dict) else None
     if not isinstance(records, list) or not records:
         raise SunstageError(f"{path} has no 'frames' list (nerfstudio transforms.json)")
-    if indices.max() >= len(records):
+    if len(records) != len_video:
         raise SunstageError(
-            f"{path} has {len(records)} poses but the video has at least {indices.max() + 1} "
-            "frames; export one pose per video frame (see the README, 'Phone tracking')"
+            f"{path} has {len(records)} poses but the video has {len_video} frames; export "
+            "one pose per video frame, in order (see the README, 'Phone tracking')"
         )
     width, height = full_size
     try:

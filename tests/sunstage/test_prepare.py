@@ -113,6 +113,7 @@ def test_prepare_rejects_blink_and_glare_frames(source, prepared):
             assert i not in used
     injected = sum(r["blink"] or r["glare"] for r in truth["frames"])
     assert len(dropped) <= injected + 2, dropped  # few false rejections
+    assert report["landmarks"]["source"].endswith("landmarks.json")
 
 
 def test_blurred_frames_are_rejected(source):
@@ -218,6 +219,13 @@ def test_bad_inputs_are_clear_errors(source, tmp_path):
     with pytest.raises(SunstageError, match="usable frames"):
         prepare(root / "video.mp4", tmp_path / "d",
                 PrepareOptions(landmarks=few, poses=root / "transforms.json"))  # fmt: skip
+    short = tmp_path / "short.json"
+    poses = json.loads((root / "transforms.json").read_text())
+    poses["frames"] = poses["frames"][:-1]
+    short.write_text(json.dumps(poses))
+    with pytest.raises(SunstageError, match="47 poses but the video has 48 frames"):
+        prepare(root / "video.mp4", tmp_path / "f",
+                PrepareOptions(landmarks=root / "landmarks.json", poses=short))  # fmt: skip
     with pytest.raises(SunstageError, match="--frames"):
         prepare(root / "video.mp4", tmp_path / "e", PrepareOptions(frames=1))
 
