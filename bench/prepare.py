@@ -62,9 +62,9 @@ def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     """Return the accuracy of one prepared capture against the source's ground truth."""
     import cv2
 
-    from sunstage.capture import load_capture
+    from sunstage.capture import MASK_SKIN, load_capture
+    from sunstage.metrics import skin_iou
     from sunstage.prepare import _crop
-    from sunstage.skin_mask import skin_iou
 
     transforms = json.loads((source / "transforms.json").read_text())
     truth = json.loads((source / "ground_truth" / "scene.json").read_text())
@@ -74,7 +74,8 @@ def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     for frame, provenance in zip(capture.frames, capture.prepared["frames"], strict=True):
         record = transforms["frames"][provenance["video_frame"]]
         mask = cv2.imread(str(source / record["mask_path"]), cv2.IMREAD_GRAYSCALE)
-        ious.append(skin_iou(frame.mask(), _crop(mask, provenance["crop"], size, nearest=True)))
+        truth_mask = _crop(mask, provenance["crop"], size, nearest=True)
+        ious.append(skin_iou(frame.mask() == MASK_SKIN, truth_mask))
         yaw_error.append(_yaw(frame.camera_to_world) - _yaw(record["transform_matrix"]))
         x0, y0, side = provenance["crop"]
         in_video = frame.landmarks * side / size + [x0, y0]

@@ -204,13 +204,3 @@ def _largest_component(mask: np.ndarray) -> np.ndarray:
         return mask
     biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     return labels == biggest
-
-
-def skin_iou(mask: np.ndarray, truth: np.ndarray) -> float:
-    """Return the IoU of two masks' skin (255), counting only pixels the truth does not
-    mark ignore (128): those are the truth's own don't-care pixels."""
-    scored = truth != MASK_IGNORE
-    a = (mask == MASK_SKIN) & scored
-    b = (truth == MASK_SKIN) & scored
-    union = (a | b).sum()
-    return float((a & b).sum() / union) if union else 1.0

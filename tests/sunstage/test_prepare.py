@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from sunstage.capture import load_capture
+from sunstage.capture import MASK_SKIN, load_capture
 from sunstage.errors import SunstageError
 from sunstage.landmarks import dlib_available
+from sunstage.metrics import skin_iou
 from sunstage.prepare import PrepareOptions, _crop, _reject, prepare
-from sunstage.skin_mask import skin_iou
 
 N_FRAMES = 48
 BLINK_EVERY, GLARE_EVERY = 11, 13
@@ -83,7 +83,7 @@ def test_prepare_recovers_frames_masks_and_rig_yaw(source, prepared):
         assert np.abs(written.astype(float) - expected).mean() < 6.0
         truth_mask = cv2.imread(str(root / source_frame["mask_path"]), cv2.IMREAD_GRAYSCALE)
         truth_mask = _crop(truth_mask, provenance["crop"], 224, nearest=True)
-        ious.append(skin_iou(frame.mask(), truth_mask))
+        ious.append(skin_iou(frame.mask() == MASK_SKIN, truth_mask))
         # What the mask calls background (panoramas are made of it) is background.
         background.append((truth_mask[frame.mask() == 0] == 0).mean())
         yaw_error.append(_yaw_of(frame.camera_to_world) - _yaw_of(source_frame["transform_matrix"]))
