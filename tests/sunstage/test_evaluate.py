@@ -1,0 +1,113 @@
+"""``sunstage evaluate``: a capture's own ground truth, written as a fit, scores high on its
+test frames and zero on the truth errors; a wrong sun is measured as wrong."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sunstage.errors import SunstageError
+from sunstage.evaluate import evaluate, image_scores
+
+
+@pytest.fixture(scope="module")
+def truth_fit(tmp_path_factory):
+    """A tiny noiseless capture (our renderer) with OLAT, new-sun, HDRI and view test
+    frames, and its true scene written as a fit."""
+    from morphable import load_builtin
+    from sunstage.synth.generate import config_for, synthesize
+    from sunstage.truth_fit import write_truth_fit
+
+    model = load_builtin()
+    root = tmp_path_factory.mktemp("evaluate")
+    config = config_for(
+        "tiny", renderer="sunstage", frames=6, size=64, texture_size=128, noise=0.0,
+        olat=2, other_suns=1, other_skies=1, views=2,
+    )  # fmt: skip
+    synthesize(config, root / "capture", model=model)
+    return root / "capture", write_truth_fit(root / "capture", root / "fit", model=model)
+
+
+def test_the_true_scene_scores_high_and_its_truth_errors_are_zero(truth_fit, tmp_path):
+    capture, fit = truth_fit
+    metrics = evaluate(fit, capture, tmp_path / "eval", env_lights=16)
+    written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert written["relight"] == metrics["relight"]
+    assert (tmp_path / "eval" / "contact_sheet.png").is_file()
+    for kind, count in (("relight", 4), ("view", 2)):
+        summary = metrics[kind]
+        assert summary["n_frames"] == count
+        assert set(summary) == {"n_frames", "psnr", "psnr_aligned", "ssim", "ssim_aligned"}
+        # The alignment leaves clipped highlights out, so it does not make things worse.
+        assert summary["psnr_aligned"] >= summary["psnr"] - 0.1
+    # What is left between the true scene and its capture: the truth fit's per-region
+    # specular (region medians of the true per-texel maps), the shadow maps' resolution and,
+    # for sky light, that the capture's renderer leaves the sky unshadowed (an HDRI frame is
+    # its sky alone, so it is not scored here). Measured 24.8-27.3 / 23.6 / 26.0-29.9 dB.
+    assert metrics["groups"]["olat"]["psnr_aligned"] > 24.0
+    assert metrics["groups"]["sun"]["psnr_aligned"] > 22.0
+    assert metrics["groups"]["view"]["psnr_aligned"] > 25.0
+    assert metrics["groups"]["olat"]["ssim_aligned"] > 0.9
+    assert metrics["groups"]["hdri"]["n_frames"] == 1
+    assert metrics["ground_truth"] is True
+    assert metrics["sun_error_deg"] < 1e-3
+    assert metrics["normal_error_deg"] < 4.0
+    assert metrics["albedo_si_rmse"] < 1e-3
+    assert metrics["geometry"]["rotation_error_deg_max"] < 1e-3
+    assert metrics["geometry"]["surface_distance_mm_mean"] < 1.0
+
+
+def test_a_wrong_sun_is_measured(truth_fit, tmp_path):
+    capture, fit = truth_fit
+    wrong = tmp_path / "fit"
+    shutil.copytree(fit, wrong)
+    with np.load(wrong / "scene.npz") as data:
+        arrays = dict(data)
+    direction = arrays["sun_direction"]
+    # Turn the sun 20 degrees about the vertical.
+    angle = math.radians(20.0)
+    turn = np.array([[math.cos(angle), 0, math.sin(angle)], [0, 1, 0],
+                     [-math.sin(angle), 0, math.cos(angle)]])  # fmt: skip
+    arrays["sun_direction"] = (turn @ direction).astype(direction.dtype)
+    np.savez(wrong / "scene.npz", **arrays)
+    good = evaluate(fit, capture, tmp_path / "good", env_lights=16)
+    bad = evaluate(wrong, capture, tmp_path / "bad", env_lights=16)
+    horizontal = math.hypot(direction[0], direction[2])
+    expected = math.degrees(2 * math.asin(horizontal * math.sin(angle / 2)))
+    assert bad["sun_error_deg"] == pytest.approx(expected, abs=0.01)
+    # Relight frames do not use the fit's sun; view frames do.
+    assert bad["relight"]["psnr"] == pytest.approx(good["relight"]["psnr"], abs=1e-3)
+    assert bad["view"]["psnr"] < good["view"]["psnr"] - 1.0
+
+
+def test_scores_are_ssim_and_psnr_in_srgb_inside_the_mask():
+    rng = np.random.default_rng(0)
+    target = rng.uniform(0.05, 0.8, (32, 32, 3)).astype(np.float32)
+    mask = np.zeros((32, 32), bool)
+    mask[4:28, 4:28] = True
+    same = image_scores(target, target, mask)
+    assert same["psnr"] > 100 and same["ssim"] == pytest.approx(1.0)
+    # Outside the mask nothing counts; a per-channel gain is undone by the alignment.
+    scaled = target * np.array([0.5, 1.0, 2.0], np.float32)
+    scaled[~mask] = 0.0
+    scores = image_scores(scaled, target, mask)
+    assert scores["psnr"] < 20 and scores["psnr_aligned"] > 60
+    with pytest.raises(SunstageError, match="empty"):
+        image_scores(target, target, np.zeros((32, 32), bool))
+
+
+def test_a_capture_without_test_frames_is_a_clear_error(truth_fit_dir):
+    capture = truth_fit_dir.parent / "capture"  # made with no test frames
+    with pytest.raises(SunstageError, match="no test frames"):
+        evaluate(truth_fit_dir, capture)
+    result = subprocess.run(
+        [sys.executable, "-m", "sunstage.cli", "evaluate", str(truth_fit_dir), str(capture)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2 and "no test frames" in result.stderr
