@@ -143,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
     )
     photometric = _photometric_on_synthetic(out, config, model, console) if coarse else None
     outputs = _lightstage_outputs(out, console) if photometric else None
+    evaluation = _evaluation(out, console) if photometric else None
     status = {
         "coarse_fit": coarse,
         "photometric_fit": photometric,
@@ -155,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
         "views": args.views,
         "fit": "fit/fit.json" if photometric else None,
         "lightstage_outputs": outputs,
+        "evaluation": evaluation,
         "fit_status": "photometric fit written" if photometric else "no fit yet (no capture)",
     }
     write_json(out / "status.json", status)
@@ -198,12 +200,53 @@ def run(args: argparse.Namespace) -> int:
             else ["**No fit yet**: run with a capture (`--capture-frames`).", ""]
         ),
         *(_lightstage_report(outputs) if outputs else []),
+        *(_evaluation_report(evaluation) if evaluation else []),
     ]
     write_text(out / "report.md", "\n".join(lines))
     console.print(f"wrote {out / 'report.md'} and {args.views} renders under {out / 'renders'}")
     if photometric is None:
         console.print("[yellow]no fit yet[/yellow]: no synthetic capture was fitted")
     return 0
+
+
+def _evaluation(out: Path, console: Console) -> dict:
+    """Score the demo's fit on its capture's test frames (``sunstage evaluate``)."""
+    from sunstage.evaluate import evaluate
+
+    tick = time.perf_counter()
+    with console.status("evaluating the fit on the capture's test frames"):
+        metrics = evaluate(out / "fit", out / "capture", out / "evaluation")
+    keys = ("relight", "view", "groups", "sun_error_deg", "albedo_si_rmse")
+    return {
+        **{k: metrics[k] for k in keys},
+        "normal_error_deg": metrics.get("normal_error_deg", float("nan")),
+        "seconds": round(time.perf_counter() - tick, 1),
+    }
+
+
+def _evaluation_report(evaluation: dict) -> list[str]:
+    rows = [
+        f"| {name} | {m['n_frames']} | {m['psnr']:.2f} | {m['psnr_aligned']:.2f} | "
+        f"{m['ssim']:.3f} | {m['ssim_aligned']:.3f} |"
+        for name, m in evaluation["groups"].items()
+    ]
+    return [
+        "## Evaluation on the capture's test frames (`sunstage evaluate`)",
+        "",
+        "PSNR (dB) and SSIM on skin in sRGB, raw and after a per-channel scale alignment "
+        f"(`evaluation/metrics.json`, {evaluation['seconds']} s):",
+        "",
+        "| frames | n | PSNR | aligned | SSIM | aligned |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        f"Against the ground truth: sun {evaluation['sun_error_deg']:.2f} deg, normals "
+        f"{evaluation['normal_error_deg']:.2f} deg on skin, albedo scale-invariant RMSE "
+        f"{evaluation['albedo_si_rmse']:.4f}.",
+        "",
+        "![render | truth | error](evaluation/contact_sheet.png)",
+        "",
+    ]
 
 
 def _lightstage_outputs(out: Path, console: Console) -> dict:

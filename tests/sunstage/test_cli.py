@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from sunstage.cli import main
@@ -71,6 +72,12 @@ def test_demo_writes_renders_a_coarse_and_a_photometric_fit_and_a_report(tmp_pat
     assert image.shape == (64, 64, 3)
     assert image.std() > 10  # a head, not a blank frame
     assert "photometric fit" in (tmp_path / "report.md").read_text().lower()
+    evaluation = status["evaluation"]
+    assert evaluation["relight"]["n_frames"] >= 1 and evaluation["view"]["n_frames"] >= 1
+    assert np.isfinite(evaluation["relight"]["psnr_aligned"])
+    assert evaluation["sun_error_deg"] == pytest.approx(photometric["sun_error_deg"], abs=0.01)
+    assert (tmp_path / "evaluation" / "metrics.json").is_file()
+    assert "sunstage evaluate" in (tmp_path / "report.md").read_text()
     outputs = tmp_path / "lightstage"
     for name in (
         "relight_low_sun.png",
