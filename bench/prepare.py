@@ -12,9 +12,9 @@ head half the frame height; quick: 48 frames at 256²). ``prepare`` runs three w
 Per run: skin-mask IoU against the true masks (the truth's ignore pixels not scored),
 rig yaw error after removing a global offset, landmark RMSE in video pixels (inner 51
 points, all 68, and by group), which injected blink and glare frames were dropped and
-which other frames were, the frames written and the seconds per stage. Then the coarse
-fit runs on the ``dlib`` capture (else ``given_landmarks``) and its landmark RMSE and
-mask IoU are reported, to show the prepared capture fits. Writes ``prepare.json`` and
+which other frames were, the frames written and the seconds per stage. Then ``sunstage
+fit`` runs on the ``dlib`` capture (else ``given_landmarks``): video to sun direction,
+scored against the true sun after aligning the two worlds. Writes ``prepare.json`` and
 ``prepare.png``.
 """
 
@@ -109,20 +109,39 @@ def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     }  # fmt: skip
 
 
-def _coarse(capture: pathlib.Path, out_dir: pathlib.Path) -> dict:
-    fit = out_dir / "prepare_runs" / "coarse_fit"
+def _fit(capture: pathlib.Path, source: pathlib.Path, out_dir: pathlib.Path) -> dict:
+    """Fit the prepared capture (``sunstage fit``, both stages) and score its sun against
+    the truth once the two worlds are aligned: the prepared world is the rig's own (first
+    camera toward -z), so the rotation that best maps its cameras onto the true ones
+    (Kabsch over all frames) carries the fitted sun into the true world."""
+    fit = out_dir / "prepare_runs" / "fit"
     shutil.rmtree(fit, ignore_errors=True)
     start = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(fit),
-         "--stage", "coarse"], check=True, capture_output=True, text=True,
+        [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(fit)],
+        check=True, capture_output=True, text=True,
     )  # fmt: skip
-    metrics = json.loads((fit / "coarse" / "metrics.json").read_text())
+    seconds = time.perf_counter() - start
+    coarse = json.loads((fit / "coarse" / "metrics.json").read_text())
+    record = json.loads((fit / "fit.json").read_text())
+    prepared = json.loads((capture / "transforms.json").read_text())
+    transforms = json.loads((source / "transforms.json").read_text())
+    truth = json.loads((source / "ground_truth" / "scene.json").read_text())
+    ours = np.array([f["transform_matrix"] for f in prepared["frames"]])[:, :3, :3]
+    true = np.array([transforms["frames"][p["video_frame"]]["transform_matrix"]
+                     for p in prepared["sunstage"]["prepared"]["frames"]])[:, :3, :3]  # fmt: skip
+    u, _, vt = np.linalg.svd(np.einsum("nij,nkj->ik", true, ours))
+    align = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    sun = align @ np.asarray(record["lighting"]["sun_direction"])
+    error = np.degrees(np.arccos(np.clip(sun @ np.asarray(truth["sun"]["direction"]), -1, 1)))
     return {
         "capture": capture.name,
-        "seconds": round(time.perf_counter() - start, 1),
-        "landmark_rmse_px_median": metrics["landmark_rmse_px"]["median"],
-        "mask_iou_median": metrics["mask_iou"]["median"],
+        "seconds": round(seconds, 1),
+        "coarse_landmark_rmse_px_median": coarse["landmark_rmse_px"]["median"],
+        "coarse_mask_iou_median": coarse["mask_iou"]["median"],
+        "sun_error_deg_after_aligning_worlds": round(float(error), 3),
+        "sun_direction_std_deg": record["diagnostics"]["sun_direction_std_deg"],
+        "flags": record["diagnostics"]["flags"],
     }
 
 
@@ -157,7 +176,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
                   "focal_px": focal, "renderer": "mitsuba", "quick": quick},
         "targets": TARGETS,
         "runs": results,
-        "coarse_fit_on_prepared": _coarse(out_dir / "prepare_runs" / first, out_dir),
+        "fit_on_prepared": _fit(out_dir / "prepare_runs" / first, source, out_dir),
         "dlib_installed": dlib_available(),
     }  # fmt: skip
     write_json(out_dir / "prepare.json", result)

@@ -7,7 +7,8 @@ mask (mask 255), in sRGB, both raw and after a per-channel scale alignment: albe
 light are only known up to a common scale, and a fit's colour balance up to one per
 channel. PSNR and SSIM (scikit-image's, Gaussian-weighted, averaged over the mask) are
 reported per frame and as means over the ``relight`` and ``view`` frames, and per lighting
-group (``olat``, ``sun``, ``hdri``).
+group (``olat``, ``sun``, ``hdri``); ``train`` re-renders up to 24 training frames under
+the fit's own light and exposures.
 
 Lighting of relight frames: an OLAT light or a sun as one shadowed directional light; an
 environment map as its ``env_lights`` most powerful cells, each shadowed, plus the rest as
@@ -160,6 +161,7 @@ def evaluate(
                    if any(f["group"] == g for f in per_frame)},
         "env_lights": env_lights,
     }  # fmt: skip
+    metrics["train"] = _train_scores(scene, capture, renderer)
     truth_start = time.perf_counter()
     metrics.update(_truth_metrics(scene, capture, renderer))
     fit_timings = scene.record.get("timings", {})
@@ -174,6 +176,23 @@ def evaluate(
     write_sheet(out / SHEET, tiles, 3, labels)
     write_json(out / METRICS, metrics)
     return metrics
+
+
+def _train_scores(scene, capture, renderer, most: int = 24) -> dict:
+    """Return the re-render scores of up to ``most`` training frames (evenly spread), under
+    the fit's own light and each frame's fitted exposure: how well the fit explains the
+    images it was fitted to."""
+    frames = {frame.index: frame for frame in capture.frames}
+    rows = np.unique(np.linspace(0, len(scene.cameras) - 1, most).round().astype(int))
+    scores = []
+    for row in rows:
+        frame = frames.get(scene.frame_indices[row])
+        if frame is None or frame.mask() is None or not (frame.mask() == MASK_SKIN).any():
+            continue
+        image = renderer.lit(scene.cameras[row], scene.verts[row], scene.lighting,
+                             float(scene.exposure[row]))  # fmt: skip
+        scores.append(image_scores(image, frame.image(), frame.mask() == MASK_SKIN))
+    return _summary(scores)
 
 
 def _camera(test):

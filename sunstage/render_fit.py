@@ -368,24 +368,3 @@ class FitRenderer:
             camera, verts, lighting.sun_direction, lighting.sun_rgb, lighting.sky_sh
         )
         return image * float(exposure)
-
-
-def env_as_sun_and_sky(env: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return ``(sun_direction, sun_rgb, sky_sh9)`` approximating a lat-long HDR map: its
-    clipped-off brightest pixels (a captured sun and corona) as one shadowed directional
-    light, the rest as SH9 radiance. A map without a sun gives ``sun_rgb`` near zero."""
-    from renderer.shading import env_directions, sh9_from_env
-    from sunstage.synth.sky import remove_sun
-
-    env = np.asarray(env, np.float32)
-    clipped, _ = remove_sun(env)
-    directions, solid = env_directions(*env.shape[:2])
-    power = (env - clipped) * np.asarray(solid)[:, None, None]  # irradiance per pixel
-    weight = power.sum(-1)
-    sun_rgb = power.reshape(-1, 3).sum(0)
-    if float(weight.sum()) > 0:
-        direction = (np.asarray(directions) * weight[..., None]).reshape(-1, 3).sum(0)
-        direction = direction / max(float(np.linalg.norm(direction)), 1e-12)
-    else:
-        direction = np.array([0.0, 1.0, 0.0])
-    return direction, sun_rgb, np.asarray(sh9_from_env(jnp.asarray(clipped)))

@@ -55,6 +55,8 @@ def test_the_true_scene_scores_high_and_its_truth_errors_are_zero(truth_fit, tmp
     assert metrics["groups"]["view"]["psnr_aligned"] > 25.0
     assert metrics["groups"]["olat"]["ssim_aligned"] > 0.9
     assert metrics["groups"]["hdri"]["n_frames"] == 1
+    train = metrics["train"]
+    assert train["n_frames"] == 6 and train["psnr_aligned"] > 25.0, train
     assert metrics["ground_truth"] is True
     assert metrics["sun_error_deg"] < 1e-3
     assert metrics["normal_error_deg"] < 4.0
