@@ -19,7 +19,9 @@ Where the capture has ground truth (``ground_truth/scene.json``, as ``sunstage s
 writes): the sun direction's angular error, the mean normal angular error on skin against
 the true per-pixel normals, the scale-invariant albedo RMSE on skin texels and the head's
 surface distance. Works on any capture in the DESIGN.md format; the truth-based numbers are
-simply absent without ground truth.
+simply absent without ground truth. A capture that gives its time and place
+(``capture_datetime``, ``latitude``, ``longitude``) also gets the fitted sun's elevation
+compared with the sun's astronomical one.
 """
 
 from __future__ import annotations
@@ -162,6 +164,9 @@ def evaluate(
         "env_lights": env_lights,
     }  # fmt: skip
     metrics["train"] = _train_scores(scene, capture, renderer)
+    astronomical = _astronomical_sun(scene, capture)
+    if astronomical is not None:
+        metrics["astronomical_sun"] = astronomical
     truth_start = time.perf_counter()
     metrics.update(_truth_metrics(scene, capture, renderer))
     fit_timings = scene.record.get("timings", {})
@@ -176,6 +181,36 @@ def evaluate(
     write_sheet(out / SHEET, tiles, 3, labels)
     write_json(out / METRICS, metrics)
     return metrics
+
+
+def _astronomical_sun(scene, capture) -> dict | None:
+    """The fitted sun's elevation against the sun's true elevation at the capture's time and
+    place (``capture_datetime``, ``latitude``, ``longitude``), or None without them.
+
+    Elevation only: it needs just the world's up, which every capture has; the azimuth
+    would need the world's north, which phone tracking gives only in ARKit's heading mode.
+    """
+    import datetime as dt
+
+    from sunstage.lightstage import elevation_azimuth, solar_position
+
+    if None in (capture.capture_datetime, capture.latitude, capture.longitude):
+        return None
+    try:
+        when = dt.datetime.fromisoformat(capture.capture_datetime)
+    except ValueError:
+        raise SunstageError(
+            f"capture_datetime {capture.capture_datetime!r} is not ISO 8601"
+        ) from None
+    if when.tzinfo is None:
+        raise SunstageError(
+            f"capture_datetime {capture.capture_datetime!r} has no UTC offset; add one "
+            "(e.g. +02:00) so that the sun's position can be computed"
+        )
+    elevation, _ = solar_position(when, capture.latitude, capture.longitude)
+    fitted, _ = elevation_azimuth(scene.lighting.sun_direction)
+    return {"elevation_deg": round(elevation, 3), "fit_elevation_deg": round(fitted, 3),
+            "elevation_error_deg": round(abs(fitted - elevation), 3)}  # fmt: skip
 
 
 def _train_scores(scene, capture, renderer, most: int = 24) -> dict:

@@ -88,6 +88,27 @@ def test_a_wrong_sun_is_measured(truth_fit, tmp_path):
     assert bad["view"]["psnr"] < good["view"]["psnr"] - 1.0
 
 
+def test_a_capture_with_time_and_place_scores_the_suns_elevation(truth_fit, tmp_path):
+    capture, fit = truth_fit
+    dated = tmp_path / "capture"
+    shutil.copytree(capture, dated)
+    transforms = json.loads((dated / "transforms.json").read_text())
+    # NOAA's solar noon at Greenwich on 2024-06-20: the sun due south at 61.97 degrees.
+    transforms["sunstage"].update(
+        capture_datetime="2024-06-20T12:02:00+00:00", latitude=51.4769, longitude=-0.0005
+    )
+    (dated / "transforms.json").write_text(json.dumps(transforms))
+    metrics = evaluate(fit, dated, tmp_path / "eval", env_lights=16)
+    sun = metrics["astronomical_sun"]
+    assert sun["elevation_deg"] == pytest.approx(61.97, abs=0.05)
+    with np.load(fit / "scene.npz") as data:
+        direction = data["sun_direction"]
+    fitted = math.degrees(math.asin(direction[1] / np.linalg.norm(direction)))
+    assert sun["fit_elevation_deg"] == pytest.approx(fitted, abs=1e-3)
+    assert sun["elevation_error_deg"] == pytest.approx(abs(fitted - 61.97), abs=0.05)
+    assert "astronomical_sun" not in evaluate(fit, capture, tmp_path / "plain", env_lights=16)
+
+
 def test_scores_are_ssim_and_psnr_in_srgb_inside_the_mask():
     rng = np.random.default_rng(0)
     target = rng.uniform(0.05, 0.8, (32, 32, 3)).astype(np.float32)
