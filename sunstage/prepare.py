@@ -72,6 +72,16 @@ class PrepareOptions:
             problems.append("--focal-px must be positive")
         if self.focal_mm <= 0:
             problems.append("--focal-mm must be positive")
+        if not 0 <= self.upsample <= 3:
+            problems.append("--upsample must be 0..3")
+        if self.max_analysed < self.min_frames or self.min_frames < 2:
+            problems.append("at least 2 usable frames are needed, and that many analysed")
+        for name, value, high in (("--blink-ratio", self.blink_ratio, 1.0),
+                                  ("--blur-ratio", self.blur_ratio, 1.0),
+                                  ("--glare-fraction", self.glare_fraction, 1.0),
+                                  ("--mouth-open", self.mouth_open, 10.0)):  # fmt: skip
+            if not 0.0 <= value <= high:
+                problems.append(f"{name} must be between 0 and {high:g}")
         if problems:
             raise SunstageError("; ".join(problems))
 

@@ -7,6 +7,8 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sunstage.prepare import PrepareOptions
+
     parser = subparsers.add_parser(
         "prepare",
         help="turn a selfie video into a capture: frames, landmarks, skin masks, cameras",
@@ -49,6 +51,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--upsample", type=int, default=1, help="dlib detector upsampling, for small faces"
     )
+    defaults = PrepareOptions()
+    rejection = parser.add_argument_group("frame rejection (see the README)")
+    rejection.add_argument(
+        "--blink-ratio", type=float, default=defaults.blink_ratio,
+        help="drop frames whose eye aspect ratio is under this times the video's median "
+        f"({defaults.blink_ratio:g}; 0 keeps every frame)",
+    )  # fmt: skip
+    rejection.add_argument(
+        "--mouth-open", type=float, default=defaults.mouth_open,
+        help=f"drop frames whose inner-lip aspect ratio exceeds this ({defaults.mouth_open:g})",
+    )  # fmt: skip
+    rejection.add_argument(
+        "--glare-fraction", type=float, default=defaults.glare_fraction,
+        help="drop frames with more than this share of the face clipped "
+        f"({defaults.glare_fraction:g})",
+    )  # fmt: skip
+    rejection.add_argument(
+        "--blur-ratio", type=float, default=defaults.blur_ratio,
+        help="drop frames sharper than only this share of the frames around them "
+        f"({defaults.blur_ratio:g}; 0 keeps every frame)",
+    )  # fmt: skip
     parser.set_defaults(func=run)
 
 
@@ -62,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames, size=args.size, head_fraction=args.head_fraction,
         focal_px=args.focal_px, focal_mm=args.focal_mm, landmarks=args.landmarks,
         masks=args.masks, poses=args.poses, upsample=args.upsample,
+        blink_ratio=args.blink_ratio, mouth_open=args.mouth_open,
+        glare_fraction=args.glare_fraction, blur_ratio=args.blur_ratio,
     )  # fmt: skip
     console = Console(stderr=True)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())

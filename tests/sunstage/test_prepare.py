@@ -226,6 +226,8 @@ def test_bad_inputs_are_clear_errors(source, tmp_path):
     with pytest.raises(SunstageError, match="47 poses but the video has 48 frames"):
         prepare(root / "video.mp4", tmp_path / "f",
                 PrepareOptions(landmarks=root / "landmarks.json", poses=short))  # fmt: skip
+    with pytest.raises(SunstageError, match="--glare-fraction must be between 0 and 1"):
+        prepare(root / "video.mp4", tmp_path / "g", PrepareOptions(glare_fraction=2.0))
     with pytest.raises(SunstageError, match="--frames"):
         prepare(root / "video.mp4", tmp_path / "e", PrepareOptions(frames=1))
 
@@ -237,7 +239,7 @@ def test_a_rerun_replaces_the_output_only_once_it_is_complete(source, tmp_path):
     prepare(root / "video.mp4", out, PrepareOptions(frames=12, **given))
     before = (out / "transforms.json").read_bytes()
     with pytest.raises(SunstageError, match="usable frames"):
-        prepare(root / "video.mp4", out, PrepareOptions(frames=12, min_frames=999, **given))
+        prepare(root / "video.mp4", out, PrepareOptions(frames=12, min_frames=300, **given))
     assert (out / "transforms.json").read_bytes() == before
     prepare(root / "video.mp4", out, PrepareOptions(frames=8, **given))
     assert len(list((out / "frames").iterdir())) == len(load_capture(out).frames) == 8
