@@ -53,11 +53,6 @@ def _capture(quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
     return folder
 
 
-def _yaw(camera_to_world) -> float:
-    forward = -np.asarray(camera_to_world)[:3, 2]
-    return float(np.degrees(np.arctan2(-forward[0], -forward[2])))
-
-
 def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     """Return the accuracy of one prepared capture against the source's ground truth."""
     import cv2
@@ -65,22 +60,24 @@ def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     from sunstage.capture import MASK_SKIN, load_capture
     from sunstage.metrics import skin_iou
     from sunstage.prepare import _crop
+    from sunstage.rig import yaw_deg_of
 
     transforms = json.loads((source / "transforms.json").read_text())
     truth = json.loads((source / "ground_truth" / "scene.json").read_text())
     capture = load_capture(out)
     size = capture.intrinsics.width
-    ious, yaw_error, errors = [], [], []
+    ious, true_poses, errors = [], [], []
     for frame, provenance in zip(capture.frames, capture.prepared["frames"], strict=True):
         record = transforms["frames"][provenance["video_frame"]]
         mask = cv2.imread(str(source / record["mask_path"]), cv2.IMREAD_GRAYSCALE)
         truth_mask = _crop(mask, provenance["crop"], size, nearest=True)
         ious.append(skin_iou(frame.mask() == MASK_SKIN, truth_mask))
-        yaw_error.append(_yaw(frame.camera_to_world) - _yaw(record["transform_matrix"]))
+        true_poses.append(np.asarray(record["transform_matrix"])[:3, :3])
         x0, y0, side = provenance["crop"]
         in_video = frame.landmarks * side / size + [x0, y0]
         errors.append(in_video - np.asarray(record["sunstage"]["landmarks"]))
-    yaw_error = np.asarray(yaw_error)
+    ours = np.stack([frame.camera_to_world[:3, :3] for frame in capture.frames])
+    yaw_error = yaw_deg_of(ours) - yaw_deg_of(np.stack(true_poses))
     offset = np.degrees(np.angle(np.mean(np.exp(1j * np.radians(yaw_error)))))
     yaw_residual = (yaw_error - offset + 180.0) % 360.0 - 180.0
     errors = np.asarray(errors)

@@ -242,6 +242,13 @@ class TestFrame:
         """Return the ``(H, W, 3)`` float32 linear RGB pixels (read once, then cached)."""
         return self._pixels.get("image", self.root / self.file_path, read_linear_rgb)
 
+    def camera(self):
+        """Return a ``view`` frame's own :class:`renderer.camera.PinholeCamera` (None for a
+        ``relight`` frame, which is seen by its training frame's camera)."""
+        if self.camera_to_world is None:
+            return None
+        return _pinhole(self.camera_to_world, self.intrinsics)
+
     def mask(self) -> np.ndarray | None:
         """Return the ``(H, W)`` uint8 mask, or None."""
         if self.mask_path is None:

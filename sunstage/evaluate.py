@@ -99,9 +99,8 @@ def evaluate(
     ``progress(done, total)`` is called after each test frame.
     """
     from sunstage.capture import load_capture
-    from sunstage.commands.relight import lighting, read_env
     from sunstage.io import write_json
-    from sunstage.lightstage import load_fit
+    from sunstage.lightstage import lighting, load_fit, read_env, render_lighting
     from sunstage.render_fit import FitRenderer
 
     start = time.perf_counter()
@@ -123,7 +122,7 @@ def evaluate(
         verts = scene.verts[row]
         group = _lighting_group(test)
         if test.kind == "view":
-            camera = _camera(test)
+            camera = test.camera()
             image, alpha = renderer.render(
                 camera, verts, scene.lighting.sun_direction, scene.lighting.sun_rgb,
                 scene.lighting.sky_sh,
@@ -137,7 +136,7 @@ def evaluate(
                 env = read_env(capture_dir / light.env_map, scale=light.env_scale)
             lights = lighting(scene, sun=sun, env=env, env_light_count=env_lights,
                               fit_sky=False)  # fmt: skip
-            image, alpha = _render(renderer, camera, verts, lights)
+            image, alpha = render_lighting(renderer, camera, verts, lights)
         target = test.image()
         if target.shape[:2] != image.shape[:2]:
             raise SunstageError(
@@ -163,12 +162,12 @@ def evaluate(
                    if any(f["group"] == g for f in per_frame)},
         "env_lights": env_lights,
     }  # fmt: skip
-    metrics["train"] = _train_scores(scene, capture, renderer)
+    metrics["train"] = _train_scores(scene, frames_by_index, renderer)
     astronomical = _astronomical_sun(scene, capture)
     if astronomical is not None:
         metrics["astronomical_sun"] = astronomical
     truth_start = time.perf_counter()
-    metrics.update(_truth_metrics(scene, capture, renderer))
+    metrics.update(_truth_metrics(scene, capture.root, frames_by_index, renderer))
     fit_timings = scene.record.get("timings", {})
     metrics["timings"] = {
         "render_and_score_s": round(truth_start - start, 2),
@@ -213,11 +212,10 @@ def _astronomical_sun(scene, capture) -> dict | None:
             "elevation_error_deg": round(abs(fitted - elevation), 3)}  # fmt: skip
 
 
-def _train_scores(scene, capture, renderer, most: int = 24) -> dict:
+def _train_scores(scene, frames: dict, renderer, most: int = 24) -> dict:
     """Return the re-render scores of up to ``most`` training frames (evenly spread), under
     the fit's own light and each frame's fitted exposure: how well the fit explains the
     images it was fitted to."""
-    frames = {frame.index: frame for frame in capture.frames}
     rows = np.unique(np.linspace(0, len(scene.cameras) - 1, most).round().astype(int))
     scores = []
     for row in rows:
@@ -228,24 +226,6 @@ def _train_scores(scene, capture, renderer, most: int = 24) -> dict:
                              float(scene.exposure[row]))  # fmt: skip
         scores.append(image_scores(image, frame.image(), frame.mask() == MASK_SKIN))
     return _summary(scores)
-
-
-def _camera(test):
-    from renderer.camera import pinhole_from_c2w_gl
-
-    i = test.intrinsics
-    return pinhole_from_c2w_gl(test.camera_to_world, i.fx, i.fy, i.cx, i.cy, i.width, i.height)
-
-
-def _render(renderer, camera, verts, lights: dict):
-    from sunstage.commands.relight import light_arrays
-
-    directions, rgb, sky = light_arrays(lights)
-    image, alpha = renderer.render(camera, verts, directions, rgb, sky)
-    if lights["env_lights"] is not None:
-        env_image, _ = renderer.render(camera, verts, *lights["env_lights"], np.zeros((9, 3)))
-        image = image + env_image
-    return image, alpha
 
 
 def _skin(test, frames_by_index, alpha) -> tuple[np.ndarray, str]:
@@ -277,12 +257,12 @@ def _summary(rows: list[dict]) -> dict:
     return out
 
 
-def _truth_metrics(scene, capture, renderer) -> dict:
+def _truth_metrics(scene, root: Path, frames: dict, renderer) -> dict:
     """Return the ground-truth scores (empty without ``ground_truth/scene.json``)."""
     from sunstage.capture import read_exr
     from sunstage.metrics import angle_deg
 
-    path = capture.root / "ground_truth" / "scene.json"
+    path = root / "ground_truth" / "scene.json"
     if not path.is_file():
         return {"ground_truth": False}
     truth = json.loads(path.read_text())
@@ -295,11 +275,11 @@ def _truth_metrics(scene, capture, renderer) -> dict:
     rows = range(0, len(scene.cameras), max(1, len(scene.cameras) // 12))
     for row in rows:
         index = scene.frame_indices[row]
-        frame = next((f for f in capture.frames if f.index == index), None)
+        frame = frames.get(index)
         if index not in by_frame or frame is None or frame.mask() is None:
             continue
         ours = renderer.normals(scene.cameras[row], scene.verts[row])
-        true_normals = read_exr(capture.root / by_frame[index]["normals"])
+        true_normals = read_exr(root / by_frame[index]["normals"])
         valid = ((frame.mask() == MASK_SKIN) & (np.linalg.norm(ours, axis=-1) > 0.5)
                  & (np.linalg.norm(true_normals, axis=-1) > 0.5))  # fmt: skip
         cos = np.sum(ours[valid] * true_normals[valid], -1) / np.linalg.norm(
@@ -308,8 +288,8 @@ def _truth_metrics(scene, capture, renderer) -> dict:
         errors.append(float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()))
     if errors:
         out["normal_error_deg"] = round(float(np.mean(errors)), 4)
-    out["albedo_si_rmse"] = round(_albedo_si_rmse(scene, capture.root, truth), 5)
-    out["geometry"] = _geometry_errors(scene, capture.root)
+    out["albedo_si_rmse"] = round(_albedo_si_rmse(scene, root, truth), 5)
+    out["geometry"] = _geometry_errors(scene, root)
     return out
 
 

@@ -59,10 +59,6 @@ class FrameLandmarks:
     faces: np.ndarray
     source: str
 
-    def has_face(self) -> np.ndarray:
-        """Return ``(N,)`` bool: frames that have landmarks."""
-        return np.isfinite(self.points).all(axis=(1, 2))
-
 
 class Dlib68:
     """dlib's frontal face detector and 68-point shape predictor."""

@@ -525,6 +525,76 @@ def ray_directions(camera) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
+# Lighting dicts: what relight, view and evaluate render
+
+
+def lighting(scene, *, sun, env=None, env_light_count: int = 64, extra=(), fit_sky=True) -> dict:
+    """Return the lighting dict the renders take: ``sun`` ``(direction, rgb)`` or None,
+    ``extra`` lights, the fit's sky unless ``fit_sky`` is False or a map ``env`` replaces
+    it, and the map as ``env_light_count`` shadowed lights plus its SH9 remainder."""
+    sky = np.zeros((9, 3), np.float32)
+    if fit_sky and env is None:
+        sky = np.asarray(scene.lighting.sky_sh, np.float32)
+    map_lights = None
+    if env is not None:
+        env_dirs, env_rgb, remainder = env_lights(env, env_light_count)
+        map_lights = (env_dirs, env_rgb)
+        sky = sky + remainder
+    return {"sun": sun, "extra": list(extra), "sky": sky, "env": env, "env_lights": map_lights}
+
+
+def read_env(path: Path, rotate: float = 0.0, scale: float = 1.0) -> np.ndarray:
+    """Return a lat-long HDR map from an EXR, turned and scaled; clear errors otherwise."""
+    from sunstage.capture import read_exr
+
+    try:
+        env = read_exr(path)
+    except (OSError, ValueError) as error:
+        raise SunstageError(f"{path}: not a readable EXR ({error})") from None
+    if env.ndim != 3 or env.shape[1] != 2 * env.shape[0] or not np.all(np.isfinite(env)):
+        raise SunstageError(f"{path}: expected a finite lat-long map (W = 2 H)")
+    return rotate_env(env, rotate) * scale
+
+
+def light_arrays(lights: dict, soften: float = 0.0, samples: int = 16):
+    """Return ``(directions (L, 3), rgb (L, 3), sky (9, 3))`` of a lighting dict, the sun
+    spread over an area of radius ``soften`` degrees."""
+    dirs, rgbs = [np.zeros((0, 3), np.float32)], [np.zeros((0, 3), np.float32)]
+    if lights["sun"] is not None:
+        d, e = area_light(*lights["sun"], soften, samples)
+        dirs.append(d)
+        rgbs.append(e)
+    for d, e in lights["extra"]:
+        dirs.append(np.asarray(d, np.float32)[None])
+        rgbs.append(np.asarray(e, np.float32)[None])
+    return np.concatenate(dirs), np.concatenate(rgbs), lights["sky"]
+
+
+def render_lighting(
+    renderer, camera, verts, lights: dict, *, soften: float = 0.0, samples: int = 16,
+    shadow_resolution: int | None = None, env_shadow_resolution: int | None = None,
+):  # fmt: skip
+    """Return ``(image, alpha)`` of a :func:`lighting` dict: the sun (spread over ``soften``
+    degrees) and extra lights with ``shadow_resolution`` maps, the map's lights with
+    ``env_shadow_resolution`` ones (None: the renderer's choice; renders add, since each
+    light is shaded on its own)."""
+    dirs, rgb, sky = light_arrays(lights, soften, samples)
+    image, alpha = renderer.render(
+        camera, verts, dirs, rgb, sky, shadow_resolution=shadow_resolution
+    )
+    if lights.get("env_lights") is not None:
+        env_image, _ = renderer.render(
+            camera,
+            verts,
+            *lights["env_lights"],
+            np.zeros((9, 3)),
+            shadow_resolution=env_shadow_resolution,
+        )
+        image = image + env_image
+    return image, alpha
+
+
+# ---------------------------------------------------------------------------------------
 # Backgrounds
 
 

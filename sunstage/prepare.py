@@ -88,11 +88,10 @@ class PrepareOptions:
 
 @dataclass(frozen=True, eq=False)
 class Analysis:
-    """Per analysed video frame (N of them), at analysis resolution ``scale`` x full size."""
+    """Per analysed video frame (N of them); pixel quantities in full-size video pixels."""
 
     indices: np.ndarray  # (N,) video frame index
     times_s: np.ndarray  # (N,)
-    scale: float  # analysis pixels per video pixel
     points: np.ndarray  # (N, 68, 2) landmarks in video pixels (NaN: no face)
     rejected: dict  # video frame index -> reason
     camera_to_world: np.ndarray  # (N, 4, 4) OpenGL axes
@@ -141,9 +140,8 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
             decode(len(frames), max(1, count // stride))
     indices, times = np.asarray(indices), np.asarray(times)
     count = decoded[0]
+    # video_info gives the upright size (it reads a frame when the file is rotated).
     full_height, full_width = info.height, info.width
-    if frames[0].shape[:2] != (full_height, full_width):
-        full_height, full_width = _full_size(video)
     scale = frames[0].shape[0] / full_height
     timings["decode"] = time.perf_counter() - start
 
@@ -161,7 +159,7 @@ def prepare(video: str | Path, out: str | Path, options: PrepareOptions | None =
         tick("cameras"),
     )  # fmt: skip
     timings["cameras"] = time.perf_counter() - tick_start
-    analysis = Analysis(indices, times, scale, points, rejected, cameras, yaw, intrinsics, source)
+    analysis = Analysis(indices, times, points, rejected, cameras, yaw, intrinsics, source)
 
     chosen, gaps = _select(analysis, options)
     tick_start = time.perf_counter()
@@ -207,14 +205,6 @@ def _count_frames(video: Path) -> int:
     from sunstage.video import iter_frames
 
     return sum(1 for _ in iter_frames(video, keep=lambda i: False))
-
-
-def _full_size(video: Path) -> tuple[int, int]:
-    from sunstage.video import iter_frames
-
-    for _, _, rgb in iter_frames(video):
-        return rgb.shape[0], rgb.shape[1]
-    raise AssertionError("unreachable: iter_frames raises on an empty video")
 
 
 # ---------------------------------------------------------------------------------------
@@ -411,9 +401,9 @@ def _imported_cameras(path: Path, indices: np.ndarray, full_size, len_video: int
         ) from None
     if poses.shape[1:] != (4, 4):
         raise SunstageError(f"{path}: every transform_matrix must be 4x4")
-    forward = -poses[:, :3, 2]
-    yaw = np.degrees(np.unwrap(np.arctan2(-forward[:, 0], -forward[:, 2])))
-    return poses, yaw - yaw[0], intrinsics, f"imported from {path}"
+    from sunstage.rig import yaw_deg_of
+
+    return poses, yaw_deg_of(poses[:, :3, :3]), intrinsics, f"imported from {path}"
 
 
 # ---------------------------------------------------------------------------------------

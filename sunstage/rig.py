@@ -124,7 +124,7 @@ def estimate_rig_rotations(
     camera_to_world = world_from_chain @ chain @ _CV_TO_GL
     return RigRotations(
         camera_to_world=camera_to_world,
-        yaw_deg=_yaw_deg(camera_to_world),
+        yaw_deg=yaw_deg_of(camera_to_world),
         inliers=inliers,
         loop_closed=loop_closed,
         failed_pairs=tuple(failed),
@@ -487,7 +487,7 @@ def _world_frame(first: np.ndarray, up: np.ndarray) -> np.ndarray:
     return np.stack([np.cross(up, z), up, z])
 
 
-def _yaw_deg(camera_to_world: np.ndarray) -> np.ndarray:
+def yaw_deg_of(camera_to_world: np.ndarray) -> np.ndarray:
     """Return the ``(N,)`` unwrapped yaw of OpenGL camera-to-world rotations, first one 0."""
     forward = -camera_to_world[:, :, 2]
     yaw = np.unwrap(np.arctan2(-forward[:, 0], -forward[:, 2]))

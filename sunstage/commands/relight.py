@@ -140,6 +140,15 @@ def check_view_arguments(args) -> None:
         raise SunstageError("--shadow-resolution must be between 16 and 8192")
 
 
+def shading_options(args) -> dict:
+    """Return the shadow-map sizes of :func:`sunstage.lightstage.render_lighting` that the
+    view arguments ask for."""
+    return {
+        "shadow_resolution": args.shadow_resolution,
+        "env_shadow_resolution": args.env_shadow_resolution,
+    }
+
+
 def _vector(n: int):
     def parse(text: str) -> np.ndarray:
         try:
@@ -157,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from sunstage import lightstage
-    from sunstage.lightstage import composite
+    from sunstage.lightstage import composite, render_lighting
 
     console = Console(stderr=True)
     suffix = args.out.suffix.lower()
@@ -179,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
     background = background_for(scene, args, camera, row, lights.get("env"))
     verts = scene.verts[row]
     exposure = float(scene.exposure[row])
+    shading = shading_options(args)
+    shading.update(soften=args.soften, samples=args.soften_samples)
     if args.sun_orbit:
         frames = []
         sun = lights["sun"]
@@ -195,15 +206,11 @@ def run(args: argparse.Namespace) -> int:
                     sun[1],
                 ),
             )
-            image, alpha = render_lighting(
-                renderer, camera, verts, turned, args, args.soften, args.soften_samples
-            )
+            image, alpha = render_lighting(renderer, camera, verts, turned, **shading)
             frames.append(_srgb(composite(image * exposure, alpha, background)))
         lightstage.write_video(args.out, frames)
     else:
-        image, alpha = render_lighting(
-            renderer, camera, verts, lights, args, args.soften, args.soften_samples
-        )
+        image, alpha = render_lighting(renderer, camera, verts, lights, **shading)
         write_image(args.out, composite(image * exposure, alpha, background))
     console.print(f"relight: frame {scene.frame_indices[row]} -> {args.out}")
     return 0
@@ -278,7 +285,7 @@ def lighting_from_args(scene, args, console) -> dict:
     env = None
     direction, rgb = fit_dir, fit_rgb
     if args.envmap is not None:
-        env = read_env(args.envmap, args.rotate, args.env_scale)
+        env = lightstage.read_env(args.envmap, args.rotate, args.env_scale)
         if not sun_options:
             direction = None
     if args.time_of_day is not None:
@@ -316,7 +323,7 @@ def lighting_from_args(scene, args, console) -> dict:
         if norm < 1e-9:
             raise SunstageError("--add-light direction must not be zero")
         extra.append((light[:3] / norm, light[3:]))
-    return lighting(
+    return lightstage.lighting(
         scene,
         sun=sun,
         env=env,
@@ -324,37 +331,6 @@ def lighting_from_args(scene, args, console) -> dict:
         extra=extra,
         fit_sky=not args.no_sky,
     )
-
-
-def lighting(scene, *, sun, env=None, env_light_count: int = 64, extra=(), fit_sky=True) -> dict:
-    """Return the lighting dict the renders take: ``sun`` ``(direction, rgb)`` or None,
-    ``extra`` lights, the fit's sky unless ``fit_sky`` is False or a map ``env`` replaces
-    it, and the map as ``env_light_count`` shadowed lights plus its SH9 remainder."""
-    from sunstage import lightstage
-
-    sky = np.zeros((9, 3), np.float32)
-    if fit_sky and env is None:
-        sky = np.asarray(scene.lighting.sky_sh, np.float32)
-    env_lights = None
-    if env is not None:
-        env_dirs, env_rgb, remainder = lightstage.env_lights(env, env_light_count)
-        env_lights = (env_dirs, env_rgb)
-        sky = sky + remainder
-    return {"sun": sun, "extra": list(extra), "sky": sky, "env": env, "env_lights": env_lights}
-
-
-def read_env(path: Path, rotate: float = 0.0, scale: float = 1.0) -> np.ndarray:
-    """Return a lat-long HDR map from an EXR, turned and scaled; clear errors otherwise."""
-    from sunstage import lightstage
-    from sunstage.capture import read_exr
-
-    try:
-        env = read_exr(path)
-    except (OSError, ValueError) as error:
-        raise SunstageError(f"{path}: not a readable EXR ({error})") from None
-    if env.ndim != 3 or env.shape[1] != 2 * env.shape[0] or not np.all(np.isfinite(env)):
-        raise SunstageError(f"{path}: expected a finite lat-long map (W = 2 H)")
-    return lightstage.rotate_env(env, rotate) * scale
 
 
 def _local_time(args) -> dt.datetime:
@@ -369,44 +345,6 @@ def _local_time(args) -> dt.datetime:
         raise SunstageError(f"--date/--time-of-day: {error}") from None
     zone = dt.timezone(dt.timedelta(hours=args.utc_offset))
     return dt.datetime.combine(day, clock, tzinfo=zone)
-
-
-def light_arrays(lights: dict, soften: float = 0.0, samples: int = 16):
-    """Return ``(directions (L, 3), rgb (L, 3), sky (9, 3))`` of a lighting dict, the sun
-    spread over an area of radius ``soften`` degrees."""
-    from sunstage.lightstage import area_light
-
-    dirs, rgbs = [np.zeros((0, 3), np.float32)], [np.zeros((0, 3), np.float32)]
-    if lights["sun"] is not None:
-        d, e = area_light(*lights["sun"], soften, samples)
-        dirs.append(d)
-        rgbs.append(e)
-    for d, e in lights["extra"]:
-        dirs.append(np.asarray(d, np.float32)[None])
-        rgbs.append(np.asarray(e, np.float32)[None])
-    return np.concatenate(dirs), np.concatenate(rgbs), lights["sky"]
-
-
-def render_lighting(
-    renderer, camera, verts, lights: dict, args, soften: float = 0.0, samples: int = 16
-):
-    """Return ``(image, alpha)`` of a lighting dict: the sun (spread over ``soften``
-    degrees) and extra lights with ``--shadow-resolution`` maps, the map's lights with
-    ``--env-shadow-resolution`` ones (renders add: each light is shaded on its own)."""
-    dirs, rgb, sky = light_arrays(lights, soften, samples)
-    image, alpha = renderer.render(
-        camera, verts, dirs, rgb, sky, shadow_resolution=args.shadow_resolution
-    )
-    if lights.get("env_lights") is not None:
-        env_image, _ = renderer.render(
-            camera,
-            verts,
-            *lights["env_lights"],
-            np.zeros((9, 3)),
-            shadow_resolution=args.env_shadow_resolution,
-        )
-        image = image + env_image
-    return image, alpha
 
 
 def background_for(scene, args, camera, row: int, env) -> np.ndarray | None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sunstage.synth.backdrop import BACKDROPS
     from sunstage.synth.generate import PRESETS
 
     parser = subparsers.add_parser(
@@ -35,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--head-fraction", type=float, help="share of the image height the head spans"
     )
     parser.add_argument(
-        "--backdrop", choices=("sky", "city"),
+        "--backdrop", choices=BACKDROPS,
         help="what is seen behind the head: the sky map, or a street scene to track",
     )  # fmt: skip
     parser.add_argument("--blink-every", type=int, help="shut the eyes every N frames (0: never)")

@@ -101,10 +101,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         cameras = lightstage.dolly_zoom_cameras(camera, center, args.views, *args.distance)
     if args.envmap is not None:
-        lights = relight.lighting(scene, sun=None, env=relight.read_env(args.envmap))
+        lights = lightstage.lighting(scene, sun=None, env=lightstage.read_env(args.envmap))
     else:
         sun = (np.asarray(scene.lighting.sun_direction), np.asarray(scene.lighting.sun_rgb))
-        lights = relight.lighting(scene, sun=sun)
+        lights = lightstage.lighting(scene, sun=sun)
     renderer = relight.renderer_for(scene)
     pano = None
     if args.background == "panorama":
@@ -118,7 +118,9 @@ def run(args: argparse.Namespace) -> int:
     for k, view_camera in enumerate(
         track(cameras, description="views", console=console, transient=True)
     ):
-        image, alpha = relight.render_lighting(renderer, view_camera, verts, lights, args)
+        image, alpha = lightstage.render_lighting(
+            renderer, view_camera, verts, lights, **relight.shading_options(args)
+        )
         background = None if pano is None else lightstage.env_background(pano, view_camera)
         srgb = linear_to_srgb(
             np.clip(lightstage.composite(image * exposure, alpha, background), 0, 1)

@@ -116,13 +116,18 @@ def test_prepare_rejects_blink_and_glare_frames(source, prepared):
     assert report["landmarks"]["source"].endswith("landmarks.json")
 
 
-def test_blurred_frames_are_rejected(source):
+def _first_frames(source, count: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """Return the capture's first ``count`` frames (RGB uint8) and their true landmarks."""
     root, transforms, _ = source
+    records = transforms["frames"][:count]
     frames = [
-        cv2.cvtColor(cv2.imread(str(root / f["file_path"])), cv2.COLOR_BGR2RGB)
-        for f in transforms["frames"][:12]
+        cv2.cvtColor(cv2.imread(str(root / f["file_path"])), cv2.COLOR_BGR2RGB) for f in records
     ]
-    points = np.array([f["sunstage"]["landmarks"] for f in transforms["frames"][:12]])
+    return frames, np.array([f["sunstage"]["landmarks"] for f in records])
+
+
+def test_blurred_frames_are_rejected(source):
+    frames, points = _first_frames(source, 12)
     frames[3] = cv2.GaussianBlur(frames[3], (0, 0), 2.0)
     frames[7] = cv2.blur(frames[7], (7, 1))  # motion blur
     options = PrepareOptions(blink_ratio=0.0, glare_fraction=1.0)
@@ -131,12 +136,7 @@ def test_blurred_frames_are_rejected(source):
 
 
 def test_open_mouth_frames_are_rejected(source):
-    root, transforms, _ = source
-    frames = [
-        cv2.cvtColor(cv2.imread(str(root / f["file_path"])), cv2.COLOR_BGR2RGB)
-        for f in transforms["frames"][:8]
-    ]
-    points = np.array([f["sunstage"]["landmarks"] for f in transforms["frames"][:8]])
+    frames, points = _first_frames(source, 8)
     # Frame 2's inner lips part by half the mouth's width.
     width = np.linalg.norm(points[2, 64] - points[2, 60])
     points[2, 65:68, 1] += 0.25 * width
