@@ -13,7 +13,16 @@ import pathlib
 import sys
 import time
 
-BENCHMARKS = ("model", "render", "synth", "coarse", "photometric", "relight", "prepare")
+BENCHMARKS = (
+    "model",
+    "render",
+    "synth",
+    "coarse",
+    "photometric",
+    "relight",
+    "prepare",
+    "speed_accuracy",
+)
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 

@@ -1,4 +1,5 @@
-"""Shading: energy-normalised Blinn-Phong for the sun, and environment lighting.
+"""Shading: energy-normalised Blinn-Phong (or a Beckmann microfacet lobe) for the sun, and
+environment lighting.
 
 An environment map follows the package's lat-long convention. It lights a surface either
 as SH9 irradiance (Ramamoorthi and Hanrahan 2001: cheap, diffuse only, unshadowed) or as a
@@ -52,6 +53,67 @@ def blinn_phong(
     diffuse = [r / math.pi * cos_l * e for r, e in zip(reflectance, irradiance, strict=True)]
     specular = [norm * lobe * cos_l * e for e in irradiance]
     return jnp.stack(diffuse, axis=-1), jnp.stack(specular, axis=-1)
+
+
+def _beckmann_smith_g1(alpha, cos_theta, cos_h_side):
+    """Smith's masking for a Beckmann surface (Walter et al. 2007's rational fit, as Mitsuba
+    3 evaluates it); 0 where the microfacet faces away (``cos_h_side <= 0``)."""
+    tan2 = jnp.maximum(1.0 - cos_theta * cos_theta, 0.0) / jnp.maximum(cos_theta * cos_theta, 1e-12)
+    # Double where: a = 1 / (alpha tan) is infinite at normal incidence, where G1 = 1.
+    grazing = tan2 * alpha * alpha > 1.0 / 1.6**2
+    a = 1.0 / jnp.sqrt(jnp.where(grazing, tan2 * alpha * alpha, 1.0))
+    rational = (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a)
+    return jnp.where(cos_h_side > 0, jnp.where(grazing, rational, 1.0), 0.0)
+
+
+def beckmann(
+    albedo: Float[Array, "... 3"],
+    k_s: Float[Array, ...],
+    shininess: Float[Array, ...],
+    normal: Float[Array, "... 3"],
+    view_dir: Float[Array, "... 3"],
+    light_dir: Float[Array, "... 3"],
+    light_rgb: Float[Array, "... 3"],
+) -> tuple[Float[Array, "... 3"], Float[Array, "... 3"]]:
+    """Return ``(diffuse, specular)`` like :func:`blinn_phong`, with a microfacet lobe.
+
+    ``specular = k_s D(h) G(l, v) / (4 n.v) * E``: the Beckmann distribution ``D`` with
+    roughness ``alpha = sqrt(2 / (s + 2))`` (Blinn-Phong's width for exponent ``s``: both peak
+    at ``(s + 2) / (2 pi)``), Smith masking-shadowing ``G`` and no Fresnel term (the
+    supplementary's microfacet ablation; the synthetic captures' specular). Zero where the
+    light or the view is below the surface. Same conventions and broadcasting.
+    """
+    shape = jnp.broadcast_shapes(normal.shape, view_dir.shape, light_dir.shape)
+    n, v, light = (planes(jnp.broadcast_to(x, shape)) for x in (normal, view_dir, light_dir))
+    n_dot_l = sum(a * b for a, b in zip(n, light, strict=True))
+    n_dot_v = sum(a * b for a, b in zip(n, v, strict=True))
+    lit = (n_dot_l > 0) & (n_dot_v > 0)
+    cos_l = jnp.where(n_dot_l > 0, n_dot_l, 0.0)
+    half = normalize_planes([a + b for a, b in zip(light, v, strict=True)])
+    n_dot_h = sum(a * b for a, b in zip(n, half, strict=True))
+    h_dot_l = sum(a * b for a, b in zip(half, light, strict=True))
+    h_dot_v = sum(a * b for a, b in zip(half, v, strict=True))
+    facing = lit & (n_dot_h > 0)
+    alpha2 = 2.0 / (shininess + 2.0)
+    cos_h = jnp.where(facing, n_dot_h, 1.0)
+    cos2 = cos_h * cos_h
+    distribution = jnp.exp(-(1.0 - cos2) / (cos2 * alpha2)) / (math.pi * alpha2 * cos2 * cos2)
+    alpha = jnp.sqrt(alpha2)
+    safe_l = jnp.where(facing, n_dot_l, 1.0)
+    safe_v = jnp.where(facing, n_dot_v, 1.0)
+    masking = _beckmann_smith_g1(alpha, safe_l, h_dot_l) * _beckmann_smith_g1(
+        alpha, safe_v, h_dot_v
+    )
+    lobe = jnp.where(facing, k_s * distribution * masking / (4.0 * safe_v), 0.0)
+    irradiance = planes(jnp.broadcast_to(light_rgb, shape))
+    reflectance = planes(jnp.broadcast_to(albedo, shape))
+    diffuse = [r / math.pi * cos_l * e for r, e in zip(reflectance, irradiance, strict=True)]
+    specular = [lobe * e for e in irradiance]
+    return jnp.stack(diffuse, axis=-1), jnp.stack(specular, axis=-1)
+
+
+# Specular models by name (fit configs and fit.json name them): same signature.
+SPECULAR_MODELS = {"blinn_phong": blinn_phong, "beckmann": beckmann}
 
 
 def env_directions(height: int, width: int) -> tuple[Float[Array, "H W 3"], Float[Array, " H"]]:

@@ -906,6 +906,11 @@ def coarse_fit(
     params = initial_params(model, observations, config)
     scale_centre = params.face.log_scale  # from the inter-ocular distance prior
     mask = free_mask(params, config.free)
+    if not config.free:
+        # Nothing free: the PnP start from the landmarks stands (the "w/o coarse" ablation:
+        # the photometric stage then works on the mean face at the initial poses).
+        return _finish(model, params, observations, masks, config, start, 0, math.nan,
+                       "no free parameters (coarse.free = []): the PnP start is kept")  # fmt: skip
     use_masks = (
         masks is not None
         and config.mask_weight > 0

@@ -126,6 +126,34 @@ class CoarseConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PhotometricAdam:
+    """The paper's photometric schedule (``photometric.solver = "adam"``): full-batch Adam
+    on every parameter at once, ``epochs`` steps, each learning rate decayed to 10% every
+    ``decay_every`` epochs. Rates: the SunStage supplementary's table B.2 (albedo, ``k_s``
+    and shininess 1e-2; sun direction, sun intensity and sky 1e-3; displacement 1e-4, here
+    in millimetres); the per-frame exposure, which the paper does not have, 1e-3."""
+
+    epochs: int = 4000
+    decay_every: int = 1000
+    albedo: float = 1e-2
+    k_s: float = 1e-2
+    shininess: float = 1e-2
+    sun_direction: float = 1e-3
+    sun_rgb: float = 1e-3
+    sky: float = 1e-3
+    displacement: float = 1e-4
+    exposure: float = 1e-3
+    record_every: int = 10  # epochs between history entries (cost, sun, time)
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.decay_every < 1 or self.record_every < 1:
+            raise ConfigError("photometric.adam.epochs, decay_every, record_every must be >= 1")
+        rates = dataclasses.astuple(self)[2:-1]
+        if min(rates) <= 0:
+            raise ConfigError("photometric.adam learning rates must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
 class PhotometricConfig:
     """The photometric stage: albedo, specular, sun and sky (and displacement) from colour.
 
@@ -134,6 +162,10 @@ class PhotometricConfig:
     and the displacement is linear and is solved in closed form (see sunstage.photometric).
     """
 
+    # "alternating": closed-form blocks and Gauss-Newton (sunstage.photometric); "adam": the
+    # paper's schedule (photometric.adam), for like-for-like comparison.
+    solver: Literal["alternating", "adam"] = "alternating"
+    adam: PhotometricAdam = PhotometricAdam()
     samples_per_frame: int = 4096
     texture_size: int = 256
     seed: int = 0
@@ -147,12 +179,19 @@ class PhotometricConfig:
     texture_levels: int = 3
     alternations: int = 4
     rtol: float = 1e-3  # relative cost change that ends a level
+    # NOT_CONVERGED unless the sun's last free step is under sun_tolerance_deg and the last
+    # relative cost change under settled_rtol (the displacement keeps lowering the cost).
+    sun_tolerance_deg: float = 0.25
+    settled_rtol: float = 0.02
     sun_steps: int = 2
     sun_levels: int = 2
     sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
     exposure: bool = True  # a gain per frame
     # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
     specular: Literal["global", "region"] = "region"
+    # The lobe: energy-normalised Blinn-Phong (the paper's), or Beckmann microfacet with
+    # Smith masking (the supplementary's microfacet ablation), same shininess parameter.
+    specular_model: Literal["blinn_phong", "beckmann"] = "blinn_phong"
     shininess_grid: tuple[float, ...] = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
     # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun;
     # a ridge on bands 1-2 (relative to the mean normal-equation diagonal) keeps the sky
@@ -175,6 +214,14 @@ class PhotometricConfig:
     displacement_magnitude: float = 1e2
     # Frames held out (every k-th) to score the fit; 0 uses every frame for fitting.
     holdout_every: int = 10
+    # Model selection (sunstage.model_selection): these options are chosen, in this order,
+    # by held-out PSNR on a reduced problem; a richer choice must win by select_margin_db.
+    select: tuple[Literal["specular", "displacement", "exposure", "sun_colour",
+                          "specular_model"], ...] = ()  # fmt: skip
+    select_samples: int = 1024
+    select_texture_size: int = 64
+    select_alternations: int = 3
+    select_margin_db: float = 0.1
 
     def __post_init__(self):
         if self.samples_per_frame < 64 or self.search_samples_per_frame < 16:
@@ -191,6 +238,8 @@ class PhotometricConfig:
             raise ConfigError("photometric.shininess_grid must list positive exponents")
         if self.shadow_resolution < 32 or self.shadow_sharpness <= 0:
             raise ConfigError("photometric.shadow_resolution >= 32, shadow_sharpness > 0")
+        if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
+            raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
         if self.sky_ridge < 0:
             raise ConfigError("photometric.sky_ridge must be >= 0")
         if self.robust_scale <= 0 or self.albedo_smoothness < 0:
@@ -199,6 +248,18 @@ class PhotometricConfig:
             raise ConfigError("photometric.displacement_steps >= 0, learning rate > 0")
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise ConfigError("photometric.holdout_every must be 0 (none) or >= 2")
+        if len(set(self.select)) != len(self.select):
+            raise ConfigError("photometric.select lists an option twice")
+        if self.select and self.holdout_every == 0:
+            raise ConfigError(
+                "photometric.select needs held-out frames: set photometric.holdout_every >= 2"
+            )
+        if self.select_samples < 64 or self.select_alternations < 1 or self.select_margin_db < 0:
+            raise ConfigError(
+                "photometric.select_samples >= 64, select_alternations >= 1, margin >= 0"
+            )
+        if self.select_texture_size not in (16, 32, 64, 128, 256):
+            raise ConfigError("photometric.select_texture_size must be 16, 32, 64, 128 or 256")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,18 +332,54 @@ def from_dict(cls, data: dict, where: str = ""):
     return cls(**values)
 
 
-def load_config(name_or_path: str | Path) -> FitConfig:
-    """Return the ``FitConfig`` of a TOML file, or of ``fit_configs/NAME.toml`` by name."""
+def _config_path(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
     path = Path(name_or_path)
     if not path.suffix:
         path = CONFIG_DIR / f"{name_or_path}.toml"
+    elif relative_to is not None and not path.is_absolute():
+        path = relative_to / path
     if not path.is_file():
         known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
         raise ConfigError(f"no config file {path}; built-in configs: {known}")
+    return path
+
+
+def _merged(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _load_table(path: Path, chain: tuple[Path, ...] = ()) -> dict:
+    """Return the TOML table of ``path`` with its ``base`` config's merged underneath."""
+    if path.resolve() in chain:
+        raise ConfigError(f"{path}: base configs form a loop ({' -> '.join(map(str, chain))})")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path} is not valid TOML: {error}") from error
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: base must be a config name or file, got {base!r}")
+    parent = _load_table(_config_path(base, path.parent), (*chain, path.resolve()))
+    parent.pop("name", None)
+    return _merged(parent, data)
+
+
+def load_config(name_or_path: str | Path) -> FitConfig:
+    """Return the ``FitConfig`` of a TOML file, or of ``fit_configs/NAME.toml`` by name.
+
+    A file may start from another with ``base = "NAME"`` (or a path): its tables are merged
+    over the base's, key by key, so an ablation states only what it changes.
+    """
+    path = _config_path(name_or_path)
+    data = _load_table(path)
     data.setdefault("name", path.stem)
     try:
         return from_dict(FitConfig, data)

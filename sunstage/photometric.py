@@ -51,7 +51,7 @@ from renderer.geometry import (
 )
 from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize, tile_count
-from renderer.shading import _SH_BAND, blinn_phong, sh9_basis, sh9_irradiance
+from renderer.shading import _SH_BAND, SPECULAR_MODELS, sh9_basis, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.capture import MASK_SKIN, triangle_mask_values
 from sunstage.coarse import _flat_frames, _posed_vertices, with_focal
@@ -98,13 +98,15 @@ class Lighting(eqx.Module):
 
 
 class Reflectance(eqx.Module):
-    """UV albedo ``(T, T, 3)`` (linear), per-region ``k_s`` and shininess ``(R,)``, and a UV
-    displacement map ``(T, T)`` in metres along the normal (row 0 at v = 1)."""
+    """UV albedo ``(T, T, 3)`` (linear), per-region ``k_s`` and shininess ``(R,)``, a UV
+    displacement map ``(T, T)`` in metres along the normal (row 0 at v = 1), and which
+    specular lobe ``k_s`` and shininess parametrise (``renderer.shading.SPECULAR_MODELS``)."""
 
     albedo: Float[Array, "T T 3"]
     k_s: Float[Array, " R"]
     shininess: Float[Array, " R"]
     displacement: Float[Array, "T T"]
+    specular_model: str = eqx.field(static=True, default="blinn_phong")
 
 
 class SceneFit(eqx.Module):
@@ -264,11 +266,12 @@ def shading_normals(samples: Samples, displacement: Float[Array, "T T"]) -> Floa
     return displaced_normals(samples.normal, samples.dp_du, samples.dp_dv, gradient)
 
 
-def _sun_terms(samples, normal, light_dir, shininess_px):
-    """Return ``(cos_l (N, M), lobe (N, M))``: the sun's cosine and the normalised specular
-    lobe per unit ``k_s``, ``(s + 2) / (2 pi) cos_h^s cos_l``."""
+def _sun_terms(samples, normal, light_dir, shininess_px, specular_model="blinn_phong"):
+    """Return ``(cos_l (N, M), lobe (N, M))``: the sun's cosine and the specular radiance
+    per unit ``k_s`` and irradiance (Blinn-Phong's ``(s + 2) / (2 pi) cos_h^s cos_l``, or
+    the Beckmann lobe: ``renderer.shading.SPECULAR_MODELS``)."""
     ones = jnp.ones(normal.shape, normal.dtype)
-    diffuse, specular = blinn_phong(
+    diffuse, specular = SPECULAR_MODELS[specular_model](
         ones * math.pi, jnp.ones_like(shininess_px), shininess_px, normal, samples.view,
         jnp.broadcast_to(light_dir, normal.shape), ones,
     )  # fmt: skip
@@ -276,9 +279,10 @@ def _sun_terms(samples, normal, light_dir, shininess_px):
 
 
 def render_samples(samples, normal, albedo_px, lighting: Lighting, k_s_px, shininess_px,
-                   visibility, exposure):  # fmt: skip
+                   visibility, exposure, specular_model="blinn_phong"):  # fmt: skip
     """Return the model's linear RGB ``(N, M, 3)`` at the samples."""
-    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
+    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px,
+                             specular_model)  # fmt: skip
     reflected = albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
     sun = visibility[..., None] * reflected * lighting.sun_rgb[None, None, :]
     sky = albedo_px / math.pi * sh9_irradiance(lighting.sky_sh, normal)
@@ -355,7 +359,8 @@ def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, ex
     regularised toward the previous albedo's neighbourhood mean.
     """
     size = previous.shape[0]
-    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px)
+    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px,
+                             config.specular_model)  # fmt: skip
     sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     factor = (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal)) / math.pi
     target = samples.color / exposure[:, None, None] - sun * (k_s_px * lobe)[..., None]
@@ -381,7 +386,7 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     of the sun, and the sun's colour against the sky's is lost.
     """
     sun_colour = config.sun_colour
-    cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px)
+    cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px, config.specular_model)
     sun_col = visibility[..., None] * (
         albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
     )  # (N, M, 3)
@@ -417,7 +422,8 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
 
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
-                   n_regions: int, grid, per_region: bool):  # fmt: skip
+                   n_regions: int, grid, per_region: bool,
+                   specular_model: str = "blinn_phong"):  # fmt: skip
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
@@ -432,7 +438,8 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     best_k = jnp.zeros(groups)
     best_s = jnp.full(groups, grid[0])
     for s in grid:
-        _, lobe = _sun_terms(samples, normal, lighting.sun_direction, jnp.full(normal.shape[:2], s))
+        _, lobe = _sun_terms(samples, normal, lighting.sun_direction,
+                             jnp.full(normal.shape[:2], s), specular_model)  # fmt: skip
         basis = exposure[:, None, None] * sun * lobe[..., None]  # (N, M, 3)
         num = jax.ops.segment_sum(
             (robust[..., None] * basis * residual).sum(-1).reshape(-1), region.reshape(-1), groups
@@ -560,7 +567,7 @@ def _direction_step(samples, normal, reflectance, lighting, visibility, exposure
                                robust, config)  # fmt: skip
         albedo_px, k_s_px, s_px = _px(refl, samples)
         pred = render_samples(samples, normal, albedo_px, moved, k_s_px, s_px, visibility,
-                              exposure)  # fmt: skip
+                              exposure, config.specular_model)  # fmt: skip
         return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
 
     zero = jnp.zeros(2)
@@ -574,7 +581,7 @@ def _direction_step(samples, normal, reflectance, lighting, visibility, exposure
 
 @eqx.filter_jit
 def _direction_covariance(samples, normal, albedo_px, lighting, k_s_px, shininess_px,
-                          visibility, exposure, robust):  # fmt: skip
+                          visibility, exposure, robust, specular_model):  # fmt: skip
     """Return the 2x2 covariance (radians²) of the sun direction from the Gauss-Newton
     Hessian of the joint problem (direction, sun RGB, sky SH), with the residual variance."""
 
@@ -585,7 +592,7 @@ def _direction_covariance(samples, normal, albedo_px, lighting, k_s_px, shinines
             lighting.sky_sh + theta[5:].reshape(9, 3),
         )
         pred = render_samples(samples, normal, albedo_px, moved, k_s_px, shininess_px,
-                              visibility, exposure)  # fmt: skip
+                              visibility, exposure, specular_model)  # fmt: skip
         return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
 
     theta = jnp.zeros(32)
@@ -626,9 +633,9 @@ class _Shadows:
         self.config = config
         self.budget = 0
 
-    def __call__(self, light_dir) -> Array:
-        if self.config.shadows == "off":
-            return jnp.ones(self.points.shape[:2])
+    def ensure_budget(self, light_dir) -> None:
+        """Grow the rasterizer's tile budget to what the shadow maps toward ``light_dir``
+        need (sampled on eight frames, with a 20% margin)."""
         need = max(
             int(shadow_tile_count(self.verts[i], self.faces, light_dir,
                                   resolution=self.config.shadow_resolution))
@@ -636,6 +643,11 @@ class _Shadows:
         )  # fmt: skip
         if need > self.budget:
             self.budget = int(need * 1.2) + 256
+
+    def __call__(self, light_dir) -> Array:
+        if self.config.shadows == "off":
+            return jnp.ones(self.points.shape[:2])
+        self.ensure_budget(light_dir)
         return _visibility(
             self.verts, self.faces, self.points, light_dir, self.budget,
             self.config.shadow_resolution, self.config.shadow_sharpness,
@@ -650,14 +662,14 @@ class _Shadows:
 @eqx.filter_jit
 def _displacement_steps(displacement, opt_state, samples, albedo_px, lighting, k_s_px,
                         shininess_px, visibility, exposure, robust, smooth, magnitude,
-                        learning_rate, steps: int):  # fmt: skip
+                        learning_rate, steps: int, specular_model: str):  # fmt: skip
     optimizer = optax.adam(learning_rate)
     count = jnp.maximum(jnp.sum(samples.weight), 1.0)
 
     def loss(d):
         normal = shading_normals(samples, d)
         pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, shininess_px,
-                              visibility, exposure)  # fmt: skip
+                              visibility, exposure, specular_model)  # fmt: skip
         r = pred - samples.color
         data = jnp.sum(robust[..., None] * r * r) / count
         lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
@@ -690,7 +702,8 @@ def _px(reflectance: Reflectance, samples: Samples):
 def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exposure, weight,
                          scale):  # fmt: skip
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
-    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure)
+    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure,
+                          reflectance.specular_model)  # fmt: skip
     r2 = jnp.sum((pred - samples.color) ** 2, axis=-1)
     if scale is None:  # the weighted least squares a Gauss-Newton step minimises
         return jnp.sum(weight * r2), pred
@@ -712,12 +725,13 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
     albedo_px, _, _ = _px(reflectance, samples)
     k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
                                     robust, n_regions, config.shininess_grid,
-                                    config.specular == "region")  # fmt: skip
+                                    config.specular == "region",
+                                    config.specular_model)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
     if config.exposure:
         albedo_px, k_s_px, s_px = _px(reflectance, samples)
         unit = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
-                              jnp.ones_like(exposure))  # fmt: skip
+                              jnp.ones_like(exposure), config.specular_model)  # fmt: skip
         # Held-out frames get their own gain too: it is a per-frame nuisance, which the
         # other frames cannot predict.
         everyone = robust + jnp.where(train[:, None], 0.0, samples.weight)
@@ -763,30 +777,25 @@ def photometric_fit(
         )
     n_frames = samples.weight.shape[0]
     exposure = jnp.ones(n_frames)
-
-    # Albedo start: every texel's mean colour, filled (shading unknown: a flat grey light).
-    mean = _splat(samples.uv, samples.color, weight, size)
-    count = _splat(samples.uv, jnp.ones_like(samples.color[..., :1]), weight, size)
-    albedo0 = _fill(jnp.where(count > 0, mean / jnp.maximum(count, 1e-9), 0.0), count[..., 0] > 0.5)
-    albedo0 = albedo0 / jnp.maximum(jnp.max(albedo0), 1e-6) * 0.5
-
+    albedo0, count = initial_albedo(samples, weight, size)
     saver = _Checkpoint(checkpoint, _fingerprint(inputs, config)) if checkpoint else None
     resumed = saver.load() if saver else None
 
     # 1. Sun direction search.
     tick = time.perf_counter()
     candidates = jnp.asarray(fibonacci_directions(config.sun_candidates))
-    coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
-    albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
     if resumed is not None:
         search_costs = jnp.asarray(resumed["search_costs"])
     else:
-        search_costs = _search_costs(search, albedo_search, candidates, exposure,
-                                     search_weight, config)  # fmt: skip
-    best = int(jnp.argmin(search_costs))
-    direction = candidates[best]
+        search_costs = sun_search(search, search_weight, albedo0, candidates, config)
+    direction = candidates[int(jnp.argmin(search_costs))]
     timings["sun_search"] = time.perf_counter() - tick
     report(f"sun search: best of {config.sun_candidates} directions", None, None)
+    if config.solver == "adam":
+        from sunstage.photometric_adam import adam_fit
+
+        return adam_fit(inputs, faces, config, direction, albedo0, count[..., 0], search_costs,
+                        candidates, timings, start, report, saver, resumed)  # fmt: skip
 
     # 2. Alternations.
     tick = time.perf_counter()
@@ -796,6 +805,7 @@ def photometric_fit(
         k_s=jnp.zeros(n_regions),
         shininess=jnp.full(n_regions, 16.0),
         displacement=jnp.zeros((size, size)),
+        specular_model=config.specular_model,
     )
     lighting = Lighting(direction, jnp.ones(3), jnp.zeros((9, 3)))
     normal = samples.normal
@@ -830,7 +840,8 @@ def photometric_fit(
             *(jnp.asarray(resumed[k]) for k in ("sun_direction", "sun_rgb", "sky_sh"))
         )
         reflectance = Reflectance(
-            *(jnp.asarray(resumed[k]) for k in ("albedo", "k_s", "shininess", "displacement"))
+            *(jnp.asarray(resumed[k]) for k in ("albedo", "k_s", "shininess", "displacement")),
+            specular_model=config.specular_model,
         )
         exposure, robust = jnp.asarray(resumed["exposure"]), jnp.asarray(resumed["robust"])
         observed = jnp.asarray(resumed["observed"])
@@ -870,7 +881,7 @@ def photometric_fit(
                     "displacement", _displacement_steps, reflectance.displacement, opt_state,
                     samples, albedo_px, lighting, k_s_px, s_px, visibility, exposure, robust,
                     config.displacement_smoothness, config.displacement_magnitude,
-                    config.displacement_learning_rate, steps_each,
+                    config.displacement_learning_rate, steps_each, config.specular_model,
                 )  # fmt: skip
                 if not bool(jnp.all(jnp.isfinite(d))):
                     raise PhotometricError(
@@ -880,6 +891,7 @@ def photometric_fit(
                 reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)
                 normal = shading_normals(samples, d)
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
+            sun_before = lighting.sun_direction
             for _ in range(config.sun_steps if level < config.sun_levels else 0):
                 step, before = timed("sun_steps", _direction_step, samples, normal,
                                      reflectance, lighting, visibility, exposure, robust,
@@ -908,6 +920,8 @@ def photometric_fit(
                             "cost": cost,
                             "seconds": time.perf_counter() - start,
                             "sun_direction": np.asarray(lighting.sun_direction).tolist(),
+                            "sun_free": level < config.sun_levels and config.sun_steps > 0,
+                            "sun_step_deg": _angle_deg(sun_before, lighting.sun_direction),
                             })  # fmt: skip
             report(f"alternations at {level_size}² texels", iteration + 1, cost)
             iteration += 1
@@ -928,8 +942,57 @@ def photometric_fit(
             })  # fmt: skip
     timings.update(clock)
     timings["alternations"] = time.perf_counter() - tick
+    return finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
+                      robust, observed, search_costs, candidates, timings, history,
+                      start)  # fmt: skip
 
-    # 4. Diagnostics.
+
+def _angle_deg(a, b) -> float:
+    """Angle between unit vectors, in degrees (float64: float32's arccos near 1 is ~0.02°)."""
+    cos = float(np.dot(np.asarray(a, np.float64), np.asarray(b, np.float64)))
+    return round(math.degrees(math.acos(max(-1.0, min(1.0, cos)))), 4)
+
+
+def settled(history: list[dict], config: PhotometricConfig) -> dict:
+    """Return whether a solve settled: its sun direction's last free step (history entries
+    with ``sun_free``) under ``config.sun_tolerance_deg`` and its last relative cost change
+    under ``config.settled_rtol``. Both numbers are returned for the report."""
+    steps = [h["sun_step_deg"] for h in history if h.get("sun_free")]
+    last_step = steps[-1] if steps else 0.0
+    change = 0.0
+    if len(history) >= 2:
+        change = abs(history[-2]["cost"] - history[-1]["cost"]) / max(abs(history[-1]["cost"]),
+                                                                     1e-30)  # fmt: skip
+    converged = last_step <= config.sun_tolerance_deg and change <= config.settled_rtol
+    return {"sun_last_step_deg": round(last_step, 4), "last_cost_change": round(change, 6),
+            "converged": converged}  # fmt: skip
+
+
+def initial_albedo(samples: Samples, weight, size: int):
+    """Return ``(albedo (T, T, 3), count (T, T, 1))``: every texel's mean colour, filled and
+    scaled to a maximum of 0.5 (the shading is unknown: a flat grey light), and how many
+    samples each texel has."""
+    mean = _splat(samples.uv, samples.color, weight, size)
+    count = _splat(samples.uv, jnp.ones_like(samples.color[..., :1]), weight, size)
+    albedo0 = _fill(jnp.where(count > 0, mean / jnp.maximum(count, 1e-9), 0.0), count[..., 0] > 0.5)
+    return albedo0 / jnp.maximum(jnp.max(albedo0), 1e-6) * 0.5, count
+
+
+def sun_search(search: Samples, search_weight, albedo0, candidates, config: PhotometricConfig):
+    """Return each candidate sun direction's cost (:func:`_search_costs`)."""
+    size = albedo0.shape[0]
+    coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
+    albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
+    exposure = jnp.ones(search.weight.shape[0])
+    return _search_costs(search, albedo_search, candidates, exposure, search_weight, config)
+
+
+def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,
+               visibility, normal, robust, observed, search_costs, candidates,
+               timings: dict, history: list, start: float) -> SceneFit:  # fmt: skip
+    """Return the ``SceneFit`` of a finished solve, with its diagnostics and scores."""
+    samples = inputs.samples
+    weight = samples.weight * jnp.asarray(inputs.train)[:, None]
     tick = time.perf_counter()
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     few = subsample(samples, min(512, samples.weight.shape[1]))
@@ -937,11 +1000,14 @@ def photometric_fit(
     few_px = _px(reflectance, few)
     few_vis = visibility[:, : few.weight.shape[1]]
     cov = _direction_covariance(few, few_normal, few_px[0], lighting, few_px[1], few_px[2],
-                                few_vis, exposure, robust[:, : few.weight.shape[1]])  # fmt: skip
+                                few_vis, exposure, robust[:, : few.weight.shape[1]],
+                                config.specular_model)  # fmt: skip
     std_deg = math.degrees(math.sqrt(max(float(jnp.max(jnp.linalg.eigvalsh(cov))), 0.0)))
     diagnostics = _diagnostics(samples, normal, lighting, visibility, weight, observed,
-                               std_deg, converged, search_costs, candidates, inputs)  # fmt: skip
-    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure)
+                               std_deg, settled(history, config), search_costs, candidates,
+                               inputs)  # fmt: skip
+    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure,
+                          config.specular_model)  # fmt: skip
     diagnostics.update(_scores(pred, samples, inputs.train))
     timings["diagnostics"] = time.perf_counter() - tick
     timings["total"] = time.perf_counter() - start
@@ -974,8 +1040,8 @@ def _scores(pred, samples, train) -> dict:
     return out
 
 
-def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_deg, converged,
-                 search_costs, candidates, inputs) -> dict:  # fmt: skip
+def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_deg,
+                 convergence: dict, search_costs, candidates, inputs) -> dict:  # fmt: skip
     """Return the identifiability numbers and the flags (see FLAGS)."""
     sun_rgb = np.asarray(lighting.sun_rgb)
     sky = np.asarray(lighting.sky_sh)
@@ -1016,7 +1082,7 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
     face_fraction = float(np.sum(np.asarray(observed) > 0.5)) / (size * size)
     if np.mean(lit[w]) < 0.2 or (region_range and min(region_range.values()) < 20.0):
         flags.append("LOW_COVERAGE")
-    if not converged or std_deg > 3.0 or rival < 1.02:
+    if not convergence["converged"] or std_deg > 3.0 or rival < 1.02:
         flags.append("NOT_CONVERGED")
     return {
         "flags": flags,
@@ -1028,7 +1094,7 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
         "texels_observed_fraction": round(face_fraction, 4),
         "texels_never_lit_fraction": round(never_lit, 4),
         "sun_angle_range_deg_by_region": region_range,
-        "converged": converged,
+        **convergence,
     }
 
 

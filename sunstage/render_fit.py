@@ -28,7 +28,7 @@ from renderer.geometry import (
 )
 from renderer.interpolate import interpolate, sample_texture
 from renderer.rasterize import rasterize, tile_count
-from renderer.shading import blinn_phong, sh9_irradiance
+from renderer.shading import SPECULAR_MODELS, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.photometric import Lighting, Reflectance
 
@@ -51,6 +51,7 @@ class SceneAssets(eqx.Module):
     albedo: Float[Array, "T T 3"]
     specular: Float[Array, "T T 2"]  # k_s and shininess per texel
     displacement_grad: Float[Array, "T T 2"]
+    specular_model: str = eqx.field(static=True, default="blinn_phong")
 
 
 class Render(eqx.Module):
@@ -116,7 +117,7 @@ def _light_radiance(
         surface.points, shadow, sharpness=SHADOW_SHARPNESS, bias=SHADOW_BIAS
     )
     shape = surface.normal.shape
-    diffuse, specular = blinn_phong(
+    diffuse, specular = SPECULAR_MODELS[assets.specular_model](
         surface.albedo,
         surface.maps[..., 0],
         surface.maps[..., 1],
@@ -267,6 +268,7 @@ class FitRenderer:
             displacement_grad=displacement_gradient(
                 jnp.asarray(reflectance.displacement, jnp.float32)
             ),
+            specular_model=reflectance.specular_model,
         )
         self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
         self._budget = 0

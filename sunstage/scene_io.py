@@ -180,7 +180,8 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
             "irradiance at normal incidence; sky_sh9 are radiance SH coefficients (9 x RGB)",
         },
         "reflectance": {
-            "model": "Blinn-Phong, energy normalised: k_s (s + 2) / (2 pi) cos_h^s",
+            "specular_model": refl.specular_model,
+            "model": _SPECULAR_DESCRIPTION[refl.specular_model],
             "regions": list(fit.regions),
             "k_s": k_s.round(6).tolist(),
             "shininess": shininess.round(3).tolist(),
@@ -201,6 +202,13 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
     return record
 
 
+_SPECULAR_DESCRIPTION = {
+    "blinn_phong": "Blinn-Phong, energy normalised: k_s (s + 2) / (2 pi) cos_h^s",
+    "beckmann": "Beckmann microfacet, Smith masking, no Fresnel: k_s D G / (4 cos_l cos_v), "
+    "alpha = sqrt(2 / (s + 2))",
+}
+
+
 def load_scene(directory: Path) -> tuple[Lighting, Reflectance, np.ndarray, dict]:
     """Return ``(lighting, reflectance, exposure, fit.json)`` of a saved photometric fit."""
     from sunstage.errors import SunstageError
@@ -213,6 +221,12 @@ def load_scene(directory: Path) -> tuple[Lighting, Reflectance, np.ndarray, dict
     except (OSError, ValueError, KeyError) as error:
         raise SunstageError(f"{directory}: not a readable photometric fit ({error})") from None
     lighting = Lighting(arrays["sun_direction"], arrays["sun_rgb"], arrays["sky_sh"])
+    specular_model = record.get("reflectance", {}).get("specular_model", "blinn_phong")
+    if specular_model not in _SPECULAR_DESCRIPTION:
+        raise SunstageError(
+            f"{directory}/fit.json: unknown specular_model {specular_model!r}; this version "
+            f"knows {', '.join(_SPECULAR_DESCRIPTION)}"
+        )
     reflectance = Reflectance(arrays["albedo"], arrays["k_s"], arrays["shininess"],
-                              arrays["displacement"])  # fmt: skip
+                              arrays["displacement"], specular_model)  # fmt: skip
     return lighting, reflectance, np.asarray(arrays["exposure"]), record

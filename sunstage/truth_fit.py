@@ -89,6 +89,9 @@ def write_truth_fit(capture_dir: Path, out: Path, model=None) -> Path:
         reflectance=Reflectance(
             jnp.asarray(albedo), jnp.asarray(k_s), jnp.asarray(shine),
             jnp.asarray(read_exr(truth_dir / "displacement.exr")[..., 0]),
+            # Mitsuba renders a Beckmann lobe (synth.mitsuba_render), our renderer Blinn-Phong.
+            "beckmann" if "roughconductor" in truth["bsdf_mapping"].get("type", "")
+            else "blinn_phong",
         ),
         exposure=jnp.asarray(exposure / gain),
         regions=names_r,

@@ -72,20 +72,32 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
 
     from sunstage.coarse import load_coarse_params
     from sunstage.config import to_toml
+    from sunstage.model_selection import select_model
     from sunstage.photometric import fit_inputs, neutral_vertices, photometric_fit
     from sunstage.scene_io import save_scene
 
     start = time.perf_counter()
     params, _ = load_coarse_params(out / "coarse" / "params.npz")
     checkpoint = out / "photometric_checkpoint.npz"
+    selection_path = out / "photometric_selection.json"
     if restart:
         checkpoint.unlink(missing_ok=True)
+        selection_path.unlink(missing_ok=True)
     with _stage_progress(console, "photometric", "gathering skin samples", checkpoint) as progress:
         inputs, frames, cameras = fit_inputs(model, capture, params, config.photometric)
         prepared = time.perf_counter() - start
-        fit = photometric_fit(inputs, np.asarray(model.faces), config.photometric,
+        chosen, selection = select_model(inputs, model.faces, config.photometric,
+                                         progress=progress, record_path=selection_path)  # fmt: skip
+        fit = photometric_fit(inputs, np.asarray(model.faces), chosen,
                               progress=progress, checkpoint=checkpoint)  # fmt: skip
+    config = dataclasses.replace(config, photometric=chosen)
+    if selection:
+        selection = {k: v for k, v in selection.items() if k != "fingerprint"}
+        fit = dataclasses.replace(fit, diagnostics={**fit.diagnostics,
+                                                    "model_selection": selection})  # fmt: skip
     timings = {"samples": round(prepared, 3), **fit.timings}
+    if selection:
+        timings["model_selection"] = selection["seconds"]
     coarse_metrics = out / "coarse" / "metrics.json"
     if coarse_metrics.exists():
         coarse_seconds = json.loads(coarse_metrics.read_text()).get("seconds")
@@ -99,7 +111,11 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     _previews(model, fit, inputs, frames, cameras, out / "previews.png")
     _report(fit, out / "report.md")
     checkpoint.unlink(missing_ok=True)
+    selection_path.unlink(missing_ok=True)
     diagnostics = fit.diagnostics
+    if selection:
+        choice = ", ".join(f"{k} = {v}" for k, v in selection["chosen"].items())
+        console.print(f"model selection (held-out PSNR, {selection['seconds']:.0f} s): {choice}")
     for flag in diagnostics["flags"]:
         console.print(f"[yellow]flag:[/yellow] {flag}")
     console.print(
@@ -149,6 +165,15 @@ def _report(fit, path: Path) -> None:
         f"- Texels observed: {d['texels_observed_fraction']:.1%} of the map; never sunlit: "
         f"{d['texels_never_lit_fraction']:.1%} of those",
         f"- Timings (s): {', '.join(f'{k} {v:.1f}' for k, v in fit.timings.items())}",
+    ]
+    selection = d.get("model_selection")
+    if selection:
+        choices = "; ".join(
+            f"{name} = {selection['chosen'][name]} ({', '.join(f'{v} {s}' for v, s in by.items())})"
+            for name, by in selection["heldout_sample_psnr"].items()
+        )
+        lines.append(f"- Model selection (held-out skin-sample PSNR, dB, reduced fit): {choices}")
+    lines += [
         "",
         "![observed | fit](previews.png)",
         "",

@@ -1,4 +1,4 @@
-"""Blinn-Phong against closed form, environment lighting, and their gradients."""
+"""Blinn-Phong and the Beckmann lobe against closed form, environment lighting, gradients."""
 
 import math
 
@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from renderer.shading import (
+    beckmann,
     blinn_phong,
     downsample_env,
     env_directions,
@@ -62,6 +63,73 @@ def test_blinn_phong_gradients_match_finite_differences():
         return jnp.sum(d + s)
 
     grads = jax.grad(loss)(args)
+    for name, value in args.items():
+        direction = jnp.asarray(rng.normal(size=value.shape), jnp.float32)
+        step = 1e-3 * (10.0 if name == "shininess" else 1.0)
+        plus = {**args, name: value + step * direction}
+        minus = {**args, name: value - step * direction}
+        numeric = (loss(plus) - loss(minus)) / (2 * step)
+        analytic = float(jnp.sum(grads[name] * direction))
+        assert abs(numeric - analytic) <= 2e-2 * abs(analytic) + 1e-3, name
+
+
+def _smith_g1_exact(alpha, cos_theta):
+    """Beckmann Smith masking in closed form (Walter et al. 2007, Eq. 25)."""
+    tan = np.sqrt(1 - cos_theta**2) / cos_theta
+    a = 1 / (alpha * tan)
+    erf = np.vectorize(math.erf)(a)
+    return 2 / (1 + erf + np.exp(-a * a) / (a * np.sqrt(np.pi)))
+
+
+def test_beckmann_matches_the_microfacet_closed_form():
+    rng = np.random.default_rng(4)
+    n = _unit(rng.normal(size=(256, 3)))
+    l = _unit(n + rng.normal(scale=0.7, size=(256, 3)))
+    v = _unit(n + rng.normal(scale=0.7, size=(256, 3)))
+    albedo = rng.uniform(size=(256, 3))
+    k_s = rng.uniform(0, 1, 256)
+    s = rng.uniform(2, 80, 256)
+    rgb = np.array([[3.0, 2.5, 2.0]])
+    diffuse, specular = beckmann(
+        *(jnp.asarray(a, jnp.float32) for a in (albedo, k_s, s, n, v, l, rgb))
+    )
+    cos_l, cos_v = np.sum(n * l, -1), np.sum(n * v, -1)
+    h = _unit(l + v)
+    cos_h = np.sum(n * h, -1)
+    alpha2 = 2 / (s + 2)
+    d = np.exp(-(1 - cos_h**2) / (cos_h**2 * alpha2)) / (np.pi * alpha2 * cos_h**4)
+    ok = (cos_l > 0) & (cos_v > 0) & (cos_h > 0)
+    g = np.where(ok, _smith_g1_exact(np.sqrt(alpha2), np.where(ok, cos_l, 0.5))
+                 * _smith_g1_exact(np.sqrt(alpha2), np.where(ok, cos_v, 0.5)), 0)  # fmt: skip
+    want_s = np.where(ok, k_s * d * g / (4 * np.where(ok, cos_v, 1)), 0)[:, None] * rgb
+    want_d = albedo / np.pi * np.maximum(cos_l, 0)[:, None] * rgb
+    np.testing.assert_allclose(np.asarray(diffuse), want_d, rtol=1e-4, atol=1e-6)
+    # The rational fit of G1 is within 0.4% of the closed form.
+    np.testing.assert_allclose(np.asarray(specular), want_s, rtol=8e-3, atol=1e-4)
+    assert ok.mean() > 0.5 and (~ok).any()
+    # Blinn-Phong's width: at the mirror direction both lobes peak at (s + 2) / (2 pi).
+    peak_b = beckmann(jnp.zeros(3), 1.0, 30.0, jnp.array([0.0, 0, 1]), jnp.array([0.0, 0, 1]),
+                      jnp.array([0.0, 0, 1]), jnp.ones(3))[1][0]  # fmt: skip
+    assert abs(float(peak_b) - 32 / (2 * np.pi) / 4) < 1e-3
+
+
+def test_beckmann_gradients_match_finite_differences():
+    rng = np.random.default_rng(5)
+    n = jnp.asarray(_unit(rng.normal(size=(32, 3)) + [0, 0, 2]), jnp.float32)
+    v = jnp.asarray(_unit(rng.normal(size=(32, 3)) * 0.3 + [0, 0, 1]), jnp.float32)
+    args = {
+        "k_s": jnp.asarray(rng.uniform(0.1, 1, 32), jnp.float32),
+        "shininess": jnp.asarray(rng.uniform(5, 40, 32), jnp.float32),
+        "light_dir": jnp.asarray(_unit([0.3, 0.2, 1.0]), jnp.float32),
+    }
+
+    def loss(a):
+        l = a["light_dir"] / jnp.linalg.norm(a["light_dir"])
+        _, s = beckmann(jnp.zeros(3), a["k_s"], a["shininess"], n, v, l[None], jnp.ones((1, 3)))
+        return jnp.sum(s)
+
+    grads = jax.grad(loss)(args)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads.values())
     for name, value in args.items():
         direction = jnp.asarray(rng.normal(size=value.shape), jnp.float32)
         step = 1e-3 * (10.0 if name == "shininess" else 1.0)

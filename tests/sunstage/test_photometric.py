@@ -186,11 +186,11 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, t
         sun_levels=1,
         displacement_steps=4,
     )
-    fields = "\n".join(
-        f"{k} = {json.dumps(v) if not isinstance(v, tuple) else json.dumps(list(v))}"
-        for k, v in config.__dict__.items()
+    from sunstage.config import CoarseConfig, FitConfig, to_toml
+
+    config_file.write_text(
+        to_toml(FitConfig(coarse=CoarseConfig(mask_steps=2), photometric=config))
     )
-    config_file.write_text(f"[coarse]\nmask_steps = 2\n\n[photometric]\n{fields}\n")
     out = tmp_path / "fit"
     command = [
         sys.executable,
@@ -254,3 +254,80 @@ def test_a_frame_with_nan_pixels_is_a_clear_error(sunny, model):
     cameras = [frame.camera() for frame in frames]
     with pytest.raises(photometric.PhotometricError, match="frame 1 has NaN"):
         photometric.gather_samples(model, verts, cameras, images, [None, None], 64, 0)
+
+
+def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, model, tmp_path):
+    """``solver = "adam"``: full-batch Adam on everything, soft shadows differentiated."""
+    from sunstage.config import PhotometricAdam
+
+    config = dataclasses.replace(
+        SMALL, solver="adam", adam=PhotometricAdam(epochs=200, decay_every=150, record_every=10)
+    )
+    inputs, truth = _truth_inputs(model, sunny, config)
+    faces = np.asarray(model.faces)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_the_first_checkpoint(name, step, cost):
+        if step is not None and step >= 120:
+            raise Stop
+
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(Stop):
+        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
+                                    progress=stop_after_the_first_checkpoint)  # fmt: skip
+    with np.load(checkpoint) as saved:
+        assert int(saved["epoch"]) == 100
+    messages = []
+    fit = photometric.photometric_fit(
+        inputs, faces, config, checkpoint=checkpoint,
+        progress=lambda name, step, cost: messages.append((name, step)),
+    )  # fmt: skip
+    assert ("resumed the paper schedule at epoch 100", None) in messages
+    steps = [step for name, step in messages if step is not None]
+    assert steps[0] == 101 and steps[-1] == 200
+    costs = [h["cost"] for h in fit.history]
+    assert len(costs) == 20 and all(np.isfinite(costs))
+    assert costs[-1] < 0.9 * costs[0]
+    assert fit.timings["adam_epochs"] == 100  # this call's share; the rest was resumed
+    # It starts from the search's sun and moves it; the soft shadows' gradient is finite.
+    assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 10.0
+    assert np.all(np.asarray(fit.reflectance.k_s) >= 0)
+
+
+def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
+    from sunstage.capture import load_capture
+    from sunstage.coarse import load_coarse_params
+    from sunstage.render_fit import FitRenderer
+    from sunstage.scene_io import load_scene, save_scene
+    from sunstage.truth_fit import write_truth_fit
+
+    config = dataclasses.replace(SMALL, specular_model="beckmann", texture_levels=1,
+                                 alternations=2, displacement_steps=0)  # fmt: skip
+    inputs, _ = _truth_inputs(model, sunny, config)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    assert fit.reflectance.specular_model == "beckmann"
+    assert fit.diagnostics["train_sample_psnr"] > 22.0
+    frames = list(load_capture(sunny).frames)
+    params, _ = load_coarse_params(
+        write_truth_fit(sunny, tmp_path / "truth", model) / "coarse" / "params.npz"
+    )
+    save_scene(tmp_path / "fit", fit, model, photometric.neutral_vertices(model, params),
+               config_toml="", frames=frames, coarse_params=params)  # fmt: skip
+    _, reflectance, _, record = load_scene(tmp_path / "fit")
+    assert reflectance.specular_model == "beckmann"
+    assert record["reflectance"]["specular_model"] == "beckmann"
+    # The two lobes light the same scene differently where there is a highlight.
+    camera, verts = frames[0].camera(), inputs.verts[0]
+    sun = (np.asarray(fit.lighting.sun_direction)[None], np.asarray(fit.lighting.sun_rgb)[None])
+    images = {}
+    for name in ("beckmann", "blinn_phong"):
+        shiny = photometric.Reflectance(
+            reflectance.albedo, reflectance.k_s * 0 + 0.5, reflectance.shininess,
+            reflectance.displacement, name,
+        )  # fmt: skip
+        images[name], _ = FitRenderer(model, shiny, fit.regions).render(
+            camera, verts, *sun, np.zeros((9, 3))
+        )
+    assert np.abs(images["beckmann"] - images["blinn_phong"]).max() > 0.02

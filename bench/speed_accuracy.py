@@ -1,0 +1,186 @@
+"""Speed against accuracy: the ``fast``, ``default`` and ``accurate`` configs and the paper's
+schedule on the ``standard`` capture (quick: ``tiny`` with 24 frames at 128²).
+
+Each config runs ``sunstage fit`` from scratch and is scored by ``sunstage evaluate``: wall
+time against relighting PSNR (scale-aligned, OLAT and new-sun test frames; HDRI frames
+apart) and against the sun's angular error; the sun error along each run's iterations is
+drawn from its ``fit.json`` history.
+
+The paper's schedule (2,000 Adam epochs for the coarse stage, 4,000 for the photometric one)
+takes hours here, so it is timed, not run: the coarse Adam stage for ``PAPER_COARSE_EPOCHS``
+(the per-epoch time is the difference of two run lengths, so compilation is left out) and
+the photometric Adam schedule for ``PAPER_EPOCHS`` epochs on the default's coarse fit (per
+epoch from its history). Its full time is extrapolated; its accuracy is the shortened run's,
+marked as such, which is not what 4,000 epochs would reach.
+
+Writes ``speed_accuracy.json`` and ``speed_accuracy.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shutil
+import time
+
+import numpy as np
+
+CONFIGS = ("fast", "default", "accurate")
+PAPER_COARSE_EPOCHS = (10, 40)
+PAPER_EPOCHS = 60
+PAPER_FULL = {"coarse": 2000, "photometric": 4000}
+
+
+def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> float:
+    from sunstage.cli import main
+
+    start = time.perf_counter()
+    if main(["fit", str(capture), "--out", str(out), "--config", config, *extra]) != 0:
+        raise RuntimeError(f"sunstage fit --config {config} failed on {capture}")
+    return time.perf_counter() - start
+
+
+def _scores(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
+    from sunstage.evaluate import evaluate
+    from sunstage.metrics import angle_deg
+
+    metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
+    record = json.loads((fit_dir / "fit.json").read_text())
+
+    def mean(groups):
+        rows = [f["psnr_aligned"] for f in metrics["frames"] if f["group"] in groups]
+        return round(float(np.mean(rows)), 3) if rows else None
+
+    along = [
+        {"seconds": round(h["seconds"], 2),
+         "sun_error_deg": round(float(angle_deg(h["sun_direction"], truth_sun)), 3)}
+        for h in record["history"]
+    ]  # fmt: skip
+    return {
+        "relight_psnr_aligned": mean(("olat", "sun")),
+        "relight_hdri_psnr_aligned": mean(("hdri",)),
+        "view_psnr_aligned": metrics["view"]["psnr_aligned"],
+        "train_psnr": metrics["train"]["psnr"],
+        "sun_error_deg": metrics["sun_error_deg"],
+        "normal_error_deg": metrics.get("normal_error_deg"),
+        "albedo_si_rmse": metrics.get("albedo_si_rmse"),
+        "flags": record["diagnostics"]["flags"],
+        "model_selection": record["diagnostics"].get("model_selection", {}).get("chosen"),
+        "timings": record["timings"],
+        "sun_error_along_history": along,
+    }
+
+
+def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib.Path:
+    path = out / f"paper_{coarse_epochs}_{epochs}.toml"
+    path.write_text(
+        'base = "paper"\n[coarse.solver]\n'
+        f"max_steps = {coarse_epochs}\n[photometric.adam]\nepochs = {epochs}\n"
+        f"record_every = {max(1, epochs // 20)}\n"
+    )
+    return path
+
+
+def run(quick: bool, out_dir: pathlib.Path) -> dict:
+    """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
+    from bench.coarse import _capture
+    from sunstage.io import write_json
+
+    out_dir = pathlib.Path(out_dir)
+    capture = _capture(quick, out_dir)
+    truth = json.loads((capture / "ground_truth" / "scene.json").read_text())
+    truth_sun = truth["sun"]["direction"]
+    work = out_dir / "speed_accuracy_runs"
+    work.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    for name in CONFIGS:
+        fit_dir = work / name
+        wall = _fit(capture, fit_dir, name, "--restart")
+        rows[name] = {"wall_s": round(wall, 1), **_scores(fit_dir, capture, truth_sun)}
+
+    # The paper's schedule: the coarse stage's per-epoch time from two lengths.
+    coarse_epochs = (2, 6) if quick else PAPER_COARSE_EPOCHS
+    epochs = 10 if quick else PAPER_EPOCHS
+    coarse_seconds = []
+    for n in coarse_epochs:
+        config = _paper_config(work, n, epochs)
+        _fit(capture, work / f"paper_coarse_{n}", str(config), "--stage", "coarse", "--restart")
+        metrics = json.loads((work / f"paper_coarse_{n}" / "coarse" / "metrics.json").read_text())
+        coarse_seconds.append(metrics["seconds"])
+    coarse_per_epoch = (coarse_seconds[1] - coarse_seconds[0]) / (
+        coarse_epochs[1] - coarse_epochs[0]
+    )
+    # The photometric schedule on the default's coarse fit: the same geometry, so the two
+    # photometric optimisers are compared on equal terms.
+    paper_dir = work / "paper"
+    shutil.rmtree(paper_dir, ignore_errors=True)
+    shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
+    config = _paper_config(work, coarse_epochs[0], epochs)
+    wall = _fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart")
+    paper = {"wall_s": round(wall, 1), **_scores(paper_dir, capture, truth_sun)}
+    adam_rows = [h for h in json.loads((paper_dir / "fit.json").read_text())["history"]
+                 if h["stage"] == "adam"]  # fmt: skip
+    first, last = adam_rows[0], adam_rows[-1]
+    epoch_s = (last["seconds"] - first["seconds"]) / max(last["iteration"] - first["iteration"], 1)
+    other_s = paper["timings"]["photometric_total"] - paper["timings"]["adam"]
+    full_s = (coarse_per_epoch * PAPER_FULL["coarse"] + epoch_s * PAPER_FULL["photometric"]
+              + other_s)  # fmt: skip
+    paper.update({
+        "epochs_run": epochs,
+        "coarse_epoch_s": round(coarse_per_epoch, 4),
+        "photometric_epoch_s": round(epoch_s, 4),
+        "full_schedule_s_extrapolated": round(full_s, 1),
+        "note": f"accuracy after {epochs} of {PAPER_FULL['photometric']} photometric epochs "
+        "(on the default's coarse fit); time extrapolated to the full schedule",
+    })  # fmt: skip
+    rows["paper"] = paper
+    default_s = rows["default"]["wall_s"]
+    result = {
+        "benchmark": "speed_accuracy",
+        "quick": quick,
+        "capture": capture.name,
+        "configs": rows,
+        "paper_over_default_time": round(full_s / default_s, 1),
+        "default_minus_paper_relight_psnr": round(
+            rows["default"]["relight_psnr_aligned"] - paper["relight_psnr_aligned"], 3
+        ),
+    }
+    write_json(out_dir / "speed_accuracy.json", result)
+    _chart(result, out_dir / "speed_accuracy.png")
+    return result
+
+
+def _chart(result: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sunstage.io import write_bytes_from_figure
+
+    rows = result["configs"]
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
+    for name, row in rows.items():
+        paper = name == "paper"
+        seconds = row["full_schedule_s_extrapolated"] if paper else row["wall_s"]
+        style = {"marker": "s" if paper else "o", "markersize": 8,
+                 "fillstyle": "none" if paper else "full"}  # fmt: skip
+        label = f"paper ({row['epochs_run']} epochs run, time extrapolated)" if paper else name
+        left.plot([seconds], [row["relight_psnr_aligned"]], linestyle="", label=label, **style)
+        right.plot([seconds], [row["sun_error_deg"]], linestyle="", label=label, **style)
+        if not paper:
+            along = row["sun_error_along_history"]
+            offset = row["wall_s"] - row["timings"]["photometric_total"]
+            right.plot([offset + a["seconds"] for a in along],
+                       [a["sun_error_deg"] for a in along], "-", alpha=0.4)  # fmt: skip
+    for axis in (left, right):
+        axis.set_xscale("log")
+        axis.set_xlabel("wall time, seconds (this CPU)")
+        axis.grid(alpha=0.3)
+    left.set_ylabel("relighting PSNR, dB (aligned; OLAT + new sun)")
+    right.set_ylabel("sun direction error, degrees")
+    right.legend(fontsize=7)
+    figure.suptitle(f"speed vs accuracy on the {result['capture']} capture")
+    figure.tight_layout()
+    write_bytes_from_figure(path, figure)
+    plt.close(figure)

@@ -1,0 +1,120 @@
+"""Model selection: fit no more model than the capture supports, judged on held-out frames.
+
+The options in ``photometric.select`` are decided one after another (greedy, in the order
+listed) by fitting each alternative on a reduced problem and scoring it on the frames the
+fit holds out (``photometric.holdout_every``): the held-out skin samples' PSNR, each
+held-out frame with its own exposure. A richer alternative (a later value in
+:data:`OPTIONS`) must beat the simpler one by ``select_margin_db`` to be chosen; options of
+equal size (``specular_model``) take the better score.
+
+The reduced problem keeps every frame but ``select_samples`` samples per frame, one texture
+level of ``select_texture_size`` texels and ``select_alternations`` alternations: about a
+tenth of a full fit each, enough to rank the alternatives (measured in
+``bench/photometric.py``), not to fit them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sunstage.config import PhotometricConfig
+
+# Each option's alternatives, simplest first.
+OPTIONS: dict[str, tuple] = {
+    "specular": ("global", "region"),
+    "displacement": (False, True),
+    "exposure": (False, True),
+    "sun_colour": (False, True),
+    "specular_model": ("blinn_phong", "beckmann"),
+}
+_SAME_SIZE = {"specular_model"}
+
+
+def _reduced(inputs, config: PhotometricConfig):
+    from sunstage.photometric import subsample
+
+    count = min(config.select_samples, inputs.samples.weight.shape[1])
+    search = min(config.search_samples_per_frame, count)
+    small = dataclasses.replace(inputs, samples=subsample(inputs.samples, count),
+                                search=subsample(inputs.samples, search),
+                                texture_size=config.select_texture_size)  # fmt: skip
+    reduced = dataclasses.replace(
+        config, select=(), texture_size=config.select_texture_size, texture_levels=1,
+        alternations=config.select_alternations, sun_levels=1,
+        displacement_steps=min(config.displacement_steps, 60),
+    )  # fmt: skip
+    return small, reduced
+
+
+def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
+                 record_path: Path | None = None) -> tuple[PhotometricConfig, dict]:  # fmt: skip
+    """Return ``(config with the chosen options, record)``; ``record`` has every score.
+
+    With ``record_path``, a finished selection for the same inputs and config is read from
+    there instead of being redone (a resumed fit does not select again), and a new one is
+    written there.
+    """
+    from sunstage.io import write_json
+    from sunstage.photometric import PhotometricError, _fingerprint, photometric_fit
+
+    if not config.select:
+        return config, {}
+    if bool(np.all(inputs.train)):
+        raise PhotometricError(
+            "model selection needs held-out frames: set photometric.holdout_every (the capture "
+            f"has {len(inputs.train)} frames; at least 2 x holdout_every are needed), or "
+            "photometric.select = []"
+        )
+    fingerprint = _fingerprint(inputs, config)
+    if record_path is not None and record_path.is_file():
+        saved = json.loads(record_path.read_text())
+        if saved.get("fingerprint") == fingerprint:
+            chosen = dataclasses.replace(config, **saved["chosen"])
+            return chosen, saved
+    start = time.perf_counter()
+    small, reduced = _reduced(inputs, config)
+    faces = np.asarray(faces)
+    cache: dict = {}
+
+    def score(candidate: PhotometricConfig) -> float:
+        key = repr(candidate)
+        if key not in cache:
+            fit = photometric_fit(small, faces, candidate)
+            cache[key] = float(fit.diagnostics["heldout_sample_psnr"])
+        return cache[key]
+
+    scores: dict[str, dict] = {}
+    chosen: dict = {}
+    current = reduced
+    for done, name in enumerate(config.select, 1):
+        results = {}
+        for value in OPTIONS[name]:
+            results[value] = score(dataclasses.replace(current, **{name: value}))
+        simple, rich = OPTIONS[name]
+        margin = 0.0 if name in _SAME_SIZE else config.select_margin_db
+        pick = rich if results[rich] > results[simple] + margin else simple
+        chosen[name] = pick
+        current = dataclasses.replace(current, **{name: pick})
+        scores[name] = {str(v).lower(): round(s, 3) for v, s in results.items()}
+        if progress is not None:
+            progress(f"model selection: {name} = {pick}", done, None)
+    record = {
+        "chosen": chosen,
+        "heldout_sample_psnr": scores,
+        "margin_db": config.select_margin_db,
+        "reduced": {
+            "samples_per_frame": small.samples.weight.shape[1],
+            "texture_size": reduced.texture_size,
+            "alternations": reduced.alternations,
+        },
+        "seconds": round(time.perf_counter() - start, 2),
+        "fingerprint": fingerprint,
+    }
+    if record_path is not None:
+        write_json(record_path, record)
+    return dataclasses.replace(config, **chosen), record

@@ -1,0 +1,219 @@
+"""The SunStage paper's photometric schedule: Adam on every parameter at once.
+
+``photometric.solver = "adam"`` (the ``paper`` config) replaces the alternating solver of
+:mod:`sunstage.photometric` by the supplementary's B.2 schedule: full-batch Adam, one step
+per epoch over every training frame, on the same image model and samples, with the soft
+shadows recomputed (and differentiated through) at every step. It exists to compare like
+with like: the same samples, initial sun (the same search), robust cost and regularisers,
+only the optimiser differs.
+
+Parameters and their Adam step sizes (``photometric.adam``; table B.2):
+
+- albedo (UV map), ``k_s`` and shininess per region: 1e-2;
+- sun direction (a free 3-vector, normalised in use), the sun's log RGB and the sky's SH9
+  radiance: 1e-3 (the paper's ``p_sun``, ``k_sun`` and ``E``);
+- displacement, in millimetres: 1e-4 (the paper's ``Delta X``);
+- log exposure per frame, which the paper does not have: 1e-3.
+
+Every ``decay_every`` epochs all rates drop to 10%. The paper's VGG term needs pretrained
+weights and is left out, as everywhere in this package.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float
+
+from renderer.geometry import safe_normalize
+from renderer.interpolate import sample_texture
+from renderer.shadow import shadow_map, sun_visibility
+from sunstage.config import PhotometricConfig
+from sunstage.photometric import (
+    FitInputs,
+    Lighting,
+    PhotometricError,
+    Reflectance,
+    _angle_deg,
+    _Shadows,
+    finish_fit,
+    render_samples,
+    shading_normals,
+    solve_light,
+)
+
+
+class PaperParams(eqx.Module):
+    """Everything the paper's schedule optimises, as Adam sees it."""
+
+    albedo: Float[Array, "T T 3"]
+    k_s: Float[Array, " R"]
+    shininess: Float[Array, " R"]
+    sun_direction: Float[Array, " 3"]
+    log_sun_rgb: Float[Array, " 3"]
+    sky_sh: Float[Array, "9 3"]
+    displacement_mm: Float[Array, "T T"]
+    log_exposure: Float[Array, " N"]
+
+
+def _rates(params: PaperParams, config: PhotometricConfig) -> PaperParams:
+    rates = config.adam
+    values = PaperParams(rates.albedo, rates.k_s, rates.shininess, rates.sun_direction,
+                         rates.sun_rgb, rates.sky, rates.displacement, rates.exposure)  # fmt: skip
+    return jax.tree.map(lambda leaf, rate: jnp.full_like(leaf, rate), params, values)
+
+
+def lighting_of(params: PaperParams) -> Lighting:
+    return Lighting(safe_normalize(params.sun_direction), jnp.exp(params.log_sun_rgb),
+                    params.sky_sh)  # fmt: skip
+
+
+def reflectance_of(params: PaperParams, specular_model: str) -> Reflectance:
+    return Reflectance(params.albedo, params.k_s, params.shininess,
+                       params.displacement_mm * 1e-3, specular_model)  # fmt: skip
+
+
+def _loss(params: PaperParams, samples, verts, faces, weight, config: PhotometricConfig,
+          max_tiles: int):  # fmt: skip
+    """The robust photometric cost per sample plus the displacement regularisers, with the
+    soft shadows of the current sun (differentiable in its direction)."""
+    lighting = lighting_of(params)
+
+    def frame_visibility(item):
+        frame_verts, frame_points = item
+        shadow = shadow_map(frame_verts, faces, lighting.sun_direction,
+                            resolution=config.shadow_resolution, cull_backfaces=True,
+                            max_tiles=max_tiles)  # fmt: skip
+        return sun_visibility(frame_points, shadow, sharpness=config.shadow_sharpness,
+                              bias=config.shadow_bias,
+                              mode="hard" if config.shadows == "hard" else "soft")  # fmt: skip
+
+    if config.shadows == "off":
+        visibility = jnp.ones(weight.shape)
+    else:
+        visibility = jax.lax.map(frame_visibility, (verts, samples.points))
+    displacement = params.displacement_mm * 1e-3
+    normal = shading_normals(samples, displacement)
+    albedo_px = sample_texture(params.albedo, samples.uv)
+    k_s_px = params.k_s[samples.region]
+    s_px = jnp.maximum(params.shininess, 1.0)[samples.region]
+    exposure = jnp.exp(params.log_exposure)
+    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
+                          exposure, config.specular_model)  # fmt: skip
+    r2 = jnp.sum((pred - samples.color) ** 2, axis=-1)
+    scale2 = config.robust_scale**2
+    data = jnp.sum(weight * jnp.log1p(r2 / scale2)) * scale2 / jnp.maximum(jnp.sum(weight), 1.0)
+    d = displacement
+    lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
+    regulariser = (config.displacement_smoothness * jnp.mean(lap * lap)
+                   + config.displacement_magnitude * jnp.mean(d * d))  # fmt: skip
+    return data + regulariser
+
+
+@eqx.filter_jit
+def _epoch(params, state, rates, samples, verts, faces, weight, train, config, max_tiles: int):
+    """Return ``(params, state, loss)`` after one full-batch Adam step."""
+    loss, grad = eqx.filter_value_and_grad(_loss)(params, samples, verts, faces, weight, config,
+                                                  max_tiles)  # fmt: skip
+    direction, state = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8).update(grad, state)
+    params = jax.tree.map(lambda x, d, rate: x - rate * d, params, direction, rates)
+    # Projections: albedo and k_s stay physical; exposures keep a geometric mean of 1 over
+    # the training frames (the overall scale belongs to the light).
+    log_e = params.log_exposure
+    mean = jnp.sum(jnp.where(train, log_e, 0.0)) / jnp.maximum(jnp.sum(train), 1)
+    params = eqx.tree_at(
+        lambda p: (p.albedo, p.k_s, p.log_exposure),
+        params,
+        (jnp.clip(params.albedo, 0.0, 1.0), jnp.maximum(params.k_s, 0.0), log_e - mean),
+    )
+    return params, state, loss
+
+
+def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, albedo0, observed,
+             search_costs, candidates, timings: dict, start: float, report, saver,
+             resumed):  # fmt: skip
+    """Run the paper's schedule from the search's sun ``direction`` and the mean-colour
+    albedo; return the ``SceneFit``. Checkpoints every 100 epochs through ``saver``."""
+    samples = inputs.samples
+    train = jnp.asarray(inputs.train)
+    weight = samples.weight * train[:, None]
+    n_regions = len(inputs.regions)
+    size = albedo0.shape[0]
+    n_frames = samples.weight.shape[0]
+    shadows = _Shadows(inputs.verts, faces, samples.points, config)
+    # The same start as the alternating solver: the search's sun, the mean-colour albedo,
+    # and the sun's RGB and the sky solved in closed form for them (not in the paper, which
+    # does not say how it starts; a fair start keeps the comparison about the optimiser).
+    zeros = jnp.zeros(weight.shape)
+    start_sun = jnp.asarray(direction)
+    sun_rgb, sky = solve_light(samples, samples.normal, sample_texture(albedo0, samples.uv),
+                               zeros, zeros + 16.0, shadows(start_sun), jnp.ones(n_frames),
+                               start_sun, weight, config)  # fmt: skip
+    params = PaperParams(
+        albedo=albedo0, k_s=jnp.full(n_regions, 0.05), shininess=jnp.full(n_regions, 16.0),
+        sun_direction=jnp.asarray(direction), log_sun_rgb=jnp.log(jnp.maximum(sun_rgb, 1e-3)),
+        sky_sh=sky, displacement_mm=jnp.zeros((size, size)), log_exposure=jnp.zeros(n_frames),
+    )  # fmt: skip
+    state = optax.scale_by_adam().init(params)
+    first_epoch, history = 0, []
+    if resumed is not None and "epoch" in resumed:
+        leaves = [jnp.asarray(resumed[f"param_{i}"]) for i in range(len(jax.tree.leaves(params)))]
+        params = jax.tree.unflatten(jax.tree.structure(params), leaves)
+        moments = [jnp.asarray(resumed[f"adam_{i}"]) for i in range(len(jax.tree.leaves(state)))]
+        state = jax.tree.unflatten(jax.tree.structure(state), moments)
+        first_epoch = int(resumed["epoch"])
+        history = list(json.loads(str(resumed["history"])))
+        report(f"resumed the paper schedule at epoch {first_epoch}", None, None)
+    base_rates = _rates(params, config)
+    verts = jnp.asarray(inputs.verts)
+    faces = jnp.asarray(faces)
+    schedule = config.adam
+    tick = time.perf_counter()
+    loss = math.nan
+    for epoch in range(first_epoch, schedule.epochs):
+        if epoch % 50 == 0 or epoch == first_epoch:
+            # Shadow-map tile budget for the sun as it moves (compiles again if it grows).
+            shadows.ensure_budget(lighting_of(params).sun_direction)
+        decay = 0.1 ** (epoch // schedule.decay_every)
+        rates = jax.tree.map(lambda r, decay=decay: r * decay, base_rates)
+        params, state, value = _epoch(params, state, rates, samples, verts, faces, weight, train,
+                                      config, max(shadows.budget, 1))  # fmt: skip
+        loss = float(value)
+        if not math.isfinite(loss):
+            raise PhotometricError(
+                f"the paper schedule diverged (cost {loss}) at epoch {epoch}; lower the "
+                "photometric.adam learning rates"
+            )
+        done = epoch + 1
+        if done % schedule.record_every == 0 or done == schedule.epochs:
+            sun = np.asarray(lighting_of(params).sun_direction)
+            previous = history[-1]["sun_direction"] if history else direction
+            history.append({"stage": "adam", "iteration": done, "cost": loss,
+                            "seconds": time.perf_counter() - start,
+                            "sun_direction": sun.tolist(), "sun_free": True,
+                            "sun_step_deg": _angle_deg(previous, sun)})  # fmt: skip
+        report("paper schedule (Adam)", done, loss)
+        if saver and (done % 100 == 0):
+            saver.save({
+                "search_costs": search_costs, "epoch": done, "history": json.dumps(history),
+                **{f"param_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(params))},
+                **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(state))},
+            })  # fmt: skip
+    timings["adam"] = time.perf_counter() - tick
+    timings["adam_epochs"] = schedule.epochs - first_epoch
+    lighting = lighting_of(params)
+    reflectance = reflectance_of(params, config.specular_model)
+    reflectance = eqx.tree_at(lambda r: r.shininess, reflectance,
+                              jnp.maximum(reflectance.shininess, 1.0))  # fmt: skip
+    visibility = shadows(lighting.sun_direction)
+    normal = shading_normals(samples, reflectance.displacement)
+    return finish_fit(inputs, config, reflectance, lighting, jnp.exp(params.log_exposure),
+                      visibility, normal, weight, observed, search_costs, candidates,
+                      timings, history, start)  # fmt: skip

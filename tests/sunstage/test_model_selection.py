@@ -1,0 +1,93 @@
+"""Model selection: greedy, simplest-first choices by held-out PSNR; records reused."""
+
+import dataclasses
+import types
+
+import numpy as np
+import pytest
+
+from sunstage import model_selection, photometric
+from sunstage.config import ConfigError, PhotometricConfig
+
+
+def _fake_inputs(n_frames=12, holdout=3):
+    train = np.ones(n_frames, bool)
+    train[holdout - 1 :: holdout] = False
+    samples = photometric.Samples(
+        *(np.zeros((n_frames, 128, k), np.float32) for k in (3, 2, 3, 3, 3, 3, 3)),
+        region=np.zeros((n_frames, 128), np.int32), weight=np.ones((n_frames, 128), np.float32),
+    )  # fmt: skip
+    return photometric.FitInputs(verts=np.zeros((n_frames, 3, 3), np.float32), samples=samples,
+                                 search=samples, train=train, texture_size=64,
+                                 regions=("skin",))  # fmt: skip
+
+
+def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkeypatch, tmp_path):
+    table = {
+        # (specular, exposure) -> held-out PSNR
+        ("global", False): 25.0, ("region", False): 25.05,  # region wins by less than 0.1
+        ("global", True): 26.0, ("region", True): 26.5,
+    }  # fmt: skip
+    seen = []
+
+    def fake_fit(inputs, faces, config):
+        seen.append((config.specular, config.exposure))
+        psnr = table[(config.specular, config.exposure)]
+        return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": psnr})
+
+    monkeypatch.setattr(photometric, "photometric_fit", fake_fit)
+    config = PhotometricConfig(select=("specular", "exposure"), exposure=False, holdout_every=3)
+    chosen, record = model_selection.select_model(
+        _fake_inputs(), np.zeros((1, 3), np.int32), config, record_path=tmp_path / "sel.json"
+    )
+    # specular: region's 0.05 dB is under the margin, so global; then exposure is tried with
+    # global specular (the choice carries forward) and wins by 1 dB.
+    assert record["chosen"] == {"specular": "global", "exposure": True}
+    assert chosen.specular == "global" and chosen.exposure is True
+    assert ("region", True) not in seen
+    assert record["heldout_sample_psnr"]["exposure"] == {"false": 25.0, "true": 26.0}
+    # Every candidate runs on the reduced problem.
+    assert record["reduced"]["samples_per_frame"] == 128 and record["reduced"]["texture_size"] == 64
+    # A second call with the same inputs reads the record: no fit runs.
+    seen.clear()
+    again, _ = model_selection.select_model(
+        _fake_inputs(), np.zeros((1, 3), np.int32), config, record_path=tmp_path / "sel.json"
+    )
+    assert seen == [] and again == chosen
+    # Other inputs: selected afresh.
+    other = dataclasses.replace(config, seed=5)
+    model_selection.select_model(_fake_inputs(), np.zeros((1, 3), np.int32), other,
+                                 record_path=tmp_path / "sel.json")  # fmt: skip
+    assert seen
+
+
+def test_selection_needs_held_out_frames_and_known_options():
+    with pytest.raises(ConfigError, match="held-out frames"):
+        PhotometricConfig(select=("exposure",), holdout_every=0)
+    from sunstage.config import from_dict
+
+    with pytest.raises(ConfigError, match="must be one of"):
+        from_dict(PhotometricConfig, {"select": ["albedo"]})
+    with pytest.raises(ConfigError, match="twice"):
+        PhotometricConfig(select=("exposure", "exposure"))
+    few = _fake_inputs(n_frames=4, holdout=3)
+    few = dataclasses.replace(few, train=np.ones(4, bool))
+    with pytest.raises(photometric.PhotometricError, match="held-out frames"):
+        model_selection.select_model(few, np.zeros((1, 3), np.int32),
+                                     PhotometricConfig(select=("exposure",)))  # fmt: skip
+
+
+def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
+    """A real selection on a small capture whose frames carry 15% exposure jitter."""
+    from morphable import load_builtin
+    from tests.sunstage.test_photometric import SMALL, _capture, _truth_inputs
+
+    model = load_builtin()
+    capture = _capture(tmp_path_factory, model, "jitter", exposure_jitter=0.15)
+    config = dataclasses.replace(SMALL, holdout_every=3, select=("exposure",),
+                                 select_samples=512, select_texture_size=32)  # fmt: skip
+    inputs, _ = _truth_inputs(model, capture, config)
+    _, record = model_selection.select_model(inputs, model.faces, config)
+    scores = record["heldout_sample_psnr"]["exposure"]
+    assert record["chosen"] == {"exposure": True}, scores
+    assert scores["true"] > scores["false"] + config.select_margin_db
