@@ -22,6 +22,7 @@ BENCHMARKS = (
     "relight",
     "prepare",
     "speed_accuracy",
+    "presets",
 )
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 

@@ -39,14 +39,18 @@ def _reduced(inputs, config: PhotometricConfig):
     from sunstage.photometric import subsample
 
     count = min(config.select_samples, inputs.samples.weight.shape[1])
-    search = min(config.search_samples_per_frame, count)
+    search = min(config.search_samples_per_frame, 64, count)
     small = dataclasses.replace(inputs, samples=subsample(inputs.samples, count),
                                 search=subsample(inputs.samples, search),
                                 texture_size=config.select_texture_size)  # fmt: skip
+    # One level, a small sun search and one sun step per alternation: the candidates share
+    # everything but the option, so a rough fit ranks them.
     reduced = dataclasses.replace(
-        config, select=(), texture_size=config.select_texture_size, texture_levels=1,
-        alternations=config.select_alternations, sun_levels=1,
-        displacement_steps=min(config.displacement_steps, 60),
+        config, select=(), solver="alternating", texture_size=config.select_texture_size,
+        texture_levels=1, alternations=config.select_alternations, sun_levels=1, sun_steps=1,
+        sun_candidates=min(config.sun_candidates, 96),
+        search_samples_per_frame=min(config.search_samples_per_frame, 64),
+        displacement_steps=min(config.displacement_steps, 30),
     )  # fmt: skip
     return small, reduced
 
@@ -84,7 +88,7 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     def score(candidate: PhotometricConfig) -> float:
         key = repr(candidate)
         if key not in cache:
-            fit = photometric_fit(small, faces, candidate)
+            fit = photometric_fit(small, faces, candidate, scores_only=True)
             cache[key] = float(fit.diagnostics["heldout_sample_psnr"])
         return cache[key]
 
@@ -102,7 +106,7 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
         current = dataclasses.replace(current, **{name: pick})
         scores[name] = {str(v).lower(): round(s, 3) for v, s in results.items()}
         if progress is not None:
-            progress(f"model selection: {name} = {pick}", done, None)
+            progress(f"model selection ({done}/{len(config.select)}): {name} = {pick}", None, None)
     record = {
         "chosen": chosen,
         "heldout_sample_psnr": scores,

@@ -754,8 +754,11 @@ def photometric_fit(
     *,
     progress: Callable[[str, int | None, float | None], None] | None = None,
     checkpoint: Path | None = None,
+    scores_only: bool = False,
 ) -> SceneFit:
     """Return the photometric ``SceneFit`` of the samples (see the module docstring).
+
+    ``scores_only`` skips the diagnostics but the sample PSNRs (model selection's use).
 
     With ``checkpoint``, the state after the sun search and after every texture level is
     saved there (atomically); a later call with the same inputs and config resumes after
@@ -944,7 +947,7 @@ def photometric_fit(
     timings["alternations"] = time.perf_counter() - tick
     return finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
                       robust, observed, search_costs, candidates, timings, history,
-                      start)  # fmt: skip
+                      start, scores_only)  # fmt: skip
 
 
 def _angle_deg(a, b) -> float:
@@ -989,12 +992,20 @@ def sun_search(search: Samples, search_weight, albedo0, candidates, config: Phot
 
 def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,
                visibility, normal, robust, observed, search_costs, candidates,
-               timings: dict, history: list, start: float) -> SceneFit:  # fmt: skip
-    """Return the ``SceneFit`` of a finished solve, with its diagnostics and scores."""
+               timings: dict, history: list, start: float,
+               scores_only: bool = False) -> SceneFit:  # fmt: skip
+    """Return the ``SceneFit`` of a finished solve, with its diagnostics and scores (only
+    the sample PSNRs with ``scores_only``)."""
     samples = inputs.samples
     weight = samples.weight * jnp.asarray(inputs.train)[:, None]
     tick = time.perf_counter()
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    if scores_only:
+        pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
+                              exposure, config.specular_model)  # fmt: skip
+        return SceneFit(lighting=lighting, reflectance=reflectance, exposure=exposure,
+                        regions=inputs.regions, diagnostics=_scores(pred, samples, inputs.train),
+                        timings=timings, history=tuple(history))  # fmt: skip
     few = subsample(samples, min(512, samples.weight.shape[1]))
     few_normal = shading_normals(few, reflectance.displacement)
     few_px = _px(reflectance, few)
@@ -1002,13 +1013,21 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
     cov = _direction_covariance(few, few_normal, few_px[0], lighting, few_px[1], few_px[2],
                                 few_vis, exposure, robust[:, : few.weight.shape[1]],
                                 config.specular_model)  # fmt: skip
-    std_deg = math.degrees(math.sqrt(max(float(jnp.max(jnp.linalg.eigvalsh(cov))), 0.0)))
-    diagnostics = _diagnostics(samples, normal, lighting, visibility, weight, observed,
+    hessian_deg = math.degrees(math.sqrt(max(float(jnp.max(jnp.linalg.eigvalsh(cov))), 0.0)))
+    jackknife_deg = _jackknife_sun_deg(few, few_normal, reflectance, lighting, few_vis, exposure,
+                                       robust[:, : few.weight.shape[1]], config)  # fmt: skip
+    # The Hessian's spread assumes independent pixel noise; errors in a frame's pose are
+    # shared by all its pixels, which only the frame jackknife sees. The larger is reported.
+    std_deg = max(hessian_deg, jackknife_deg)
+    diagnostics = _diagnostics(samples, normal, lighting, reflectance, visibility, weight,
+                               observed,
                                std_deg, settled(history, config), search_costs, candidates,
                                inputs)  # fmt: skip
     pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure,
                           config.specular_model)  # fmt: skip
     diagnostics.update(_scores(pred, samples, inputs.train))
+    diagnostics["sun_direction_std_deg_hessian"] = round(hessian_deg, 4)
+    diagnostics["sun_direction_std_deg_jackknife"] = round(jackknife_deg, 4)
     timings["diagnostics"] = time.perf_counter() - tick
     timings["total"] = time.perf_counter() - start
     return SceneFit(
@@ -1020,6 +1039,51 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
         timings={k: round(v, 3) for k, v in timings.items()},
         history=tuple(history),
     )
+
+
+def _jackknife_sun_deg(
+    samples,
+    normal,
+    reflectance,
+    lighting,
+    visibility,
+    exposure,
+    robust,
+    config: PhotometricConfig,
+    folds: int = 5,
+    steps: int = 3,
+) -> float:
+    """Return the sun direction's delete-a-group jackknife standard deviation (degrees):
+    the frames split into ``folds`` groups, the direction re-estimated without each (a few
+    Gauss-Newton steps from the fit's), spread scaled by ``sqrt(folds - 1)``."""
+    n_frames = robust.shape[0]
+    train = np.asarray(jnp.sum(robust, axis=1) > 0)
+    if train.sum() < 2 * folds:
+        return 0.0
+    order = np.flatnonzero(train)
+    directions = []
+    for fold in range(folds):
+        keep = np.ones(n_frames, bool)
+        keep[order[fold::folds]] = False
+        weights = robust * jnp.asarray(keep, robust.dtype)[:, None]
+        current, refl, damping = lighting, reflectance, 1e-3
+        for _ in range(steps):
+            step, before = _direction_step(samples, normal, refl, current, visibility, exposure,
+                                           weights, damping, config)  # fmt: skip
+            direction = _moved(current.sun_direction, step)
+            projected, moved = _project_jit(samples, normal, refl, direction, visibility,
+                                            exposure, weights, config)  # fmt: skip
+            after, _ = _cost(samples, normal, projected, moved, visibility, exposure, weights, None)
+            if after <= float(before):
+                current, refl, damping = moved, projected, max(damping / 3, 1e-6)
+            else:
+                damping *= 10
+        directions.append(np.asarray(current.sun_direction, np.float64))
+    directions = np.stack(directions)
+    mean = directions.mean(axis=0)
+    mean /= np.linalg.norm(mean)
+    angles = np.radians([_angle_deg(d / np.linalg.norm(d), mean) for d in directions])
+    return math.degrees(math.sqrt((folds - 1) / folds * float(np.sum(angles**2))))
 
 
 def _scores(pred, samples, train) -> dict:
@@ -1040,7 +1104,33 @@ def _scores(pred, samples, train) -> dict:
     return out
 
 
-def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_deg,
+# Skin albedo's chromaticity under white light (linear RGB), light to dark skin: the ratios
+# R/G and G/B of measured skin reflectance span about these ranges (lighter skin is less red).
+SKIN_RG = (1.45, 1.9)
+SKIN_GB = (1.25, 1.6)
+TINT_TOLERANCE = 1.3  # a factor either side of the ranges before the light counts as tinted
+
+
+def light_tint(albedo_skin, irradiance) -> dict:
+    """Return how far the light's colour is from white, judged by the skin it lit.
+
+    Albedo and light share a scale per channel, so neither's colour is identifiable alone;
+    their product, the skin's appearance, is. Its chromaticity (``R/G``, ``G/B``) against the
+    range of real skin under white light says how coloured the light was: returned as the
+    factor by which each ratio lies outside the range (1 inside).
+    """
+    appearance = np.asarray(albedo_skin) * np.asarray(irradiance) / np.mean(irradiance)
+    rg = float(appearance[0] / max(float(appearance[1]), 1e-9))
+    gb = float(appearance[1] / max(float(appearance[2]), 1e-9))
+
+    def outside(value, lo, hi):
+        return max(lo / value, value / hi, 1.0)
+
+    return {"skin_rg": round(rg, 3), "skin_gb": round(gb, 3),
+            "tint_factor": round(max(outside(rg, *SKIN_RG), outside(gb, *SKIN_GB)), 3)}  # fmt: skip
+
+
+def _diagnostics(samples, normal, lighting, reflectance, visibility, weight, observed, std_deg,
                  convergence: dict, search_costs, candidates, inputs) -> dict:  # fmt: skip
     """Return the identifiability numbers and the flags (see FLAGS)."""
     sun_rgb = np.asarray(lighting.sun_rgb)
@@ -1048,10 +1138,15 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
     # Irradiance at normal incidence: the sun's E against the sky's mean irradiance (pi L00 Y00).
     sky_irradiance = math.pi * 0.282095 * sky[0]
     sun_to_sky = float(np.mean(sun_rgb) / max(float(np.mean(sky_irradiance)), 1e-6))
-    chroma = sun_rgb / max(float(np.sum(sun_rgb)), 1e-9) * 3
-    tint = float(np.max(chroma) / max(float(np.min(chroma)), 1e-6))
     cos_l = np.asarray(jnp.sum(normal * lighting.sun_direction[None, None, :], axis=-1))
     w = np.asarray(weight) > 0
+    # The light the skin received on average (sun and sky), and the skin's median albedo.
+    sun_part = (np.asarray(visibility) * np.maximum(cos_l, 0))[w].mean() * sun_rgb
+    sky_part = np.asarray(sh9_irradiance(lighting.sky_sh, normal))[w].mean(axis=0)
+    albedo = np.asarray(reflectance.albedo)
+    seen = np.asarray(observed) > 0.5
+    skin_albedo = np.median(albedo[seen], axis=0) if seen.any() else albedo.reshape(-1, 3).mean(0)
+    tint = light_tint(skin_albedo, sun_part + sky_part)
     lit = (np.asarray(visibility) > 0.5) & (cos_l > 0) & w
     texels_total = float(np.sum(observed > 0)) or 1.0
     # Sun angle range per region: spread of the angle between normal and sun over samples.
@@ -1076,7 +1171,7 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
     flags = []
     if sun_to_sky < 1.0:
         flags.append("OVERCAST")
-    if tint > 1.6:
+    if tint["tint_factor"] > TINT_TOLERANCE:
         flags.append("TINTED_LIGHT")
     size = inputs.texture_size
     face_fraction = float(np.sum(np.asarray(observed) > 0.5)) / (size * size)
@@ -1088,7 +1183,7 @@ def _diagnostics(samples, normal, lighting, visibility, weight, observed, std_de
         "flags": flags,
         "sun_direction_std_deg": round(std_deg, 4),
         "sun_to_sky_ratio": round(sun_to_sky, 4),
-        "sun_tint_ratio": round(tint, 4),
+        "light_tint": tint,
         "search_rival_cost_ratio": round(rival, 4) if math.isfinite(rival) else None,
         "lit_sample_fraction": round(float(np.mean(lit[w])), 4),
         "texels_observed_fraction": round(face_fraction, 4),

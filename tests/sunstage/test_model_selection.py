@@ -30,7 +30,7 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
     }  # fmt: skip
     seen = []
 
-    def fake_fit(inputs, faces, config):
+    def fake_fit(inputs, faces, config, scores_only=False):
         seen.append((config.specular, config.exposure))
         psnr = table[(config.specular, config.exposure)]
         return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": psnr})

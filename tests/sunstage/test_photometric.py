@@ -331,3 +331,24 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
             camera, verts, *sun, np.zeros((9, 3))
         )
     assert np.abs(images["beckmann"] - images["blinn_phong"]).max() > 0.02
+
+
+LIGHT_SKIN, DARK_SKIN = np.array([0.62, 0.42, 0.33]), np.array([0.16, 0.085, 0.055])
+
+
+@pytest.mark.parametrize(
+    ("kelvin", "skin", "tinted"),
+    [(6500, LIGHT_SKIN, False), (6500, DARK_SKIN, False), (5600, LIGHT_SKIN, False),
+     (5600, DARK_SKIN, False), (3200, LIGHT_SKIN, True), (3200, DARK_SKIN, True),
+     (2500, DARK_SKIN, True), (10000, LIGHT_SKIN, True),
+     # A blue light on dark skin looks like lighter skin under white light: not told apart.
+     (10000, DARK_SKIN, False)],
+)  # fmt: skip
+def test_a_coloured_light_is_told_by_the_skin_it_lit(kelvin, skin, tinted):
+    from sunstage.lightstage import kelvin_rgb
+
+    light = kelvin_rgb(kelvin) / kelvin_rgb(6500)  # white at 6500 K (D65)
+    # However the fit splits the colour between albedo and light, the product decides.
+    for split in (np.ones(3), light):
+        factor = photometric.light_tint(skin * split, light / split)["tint_factor"]
+        assert (factor > photometric.TINT_TOLERANCE) == tinted, factor
