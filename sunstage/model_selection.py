@@ -64,16 +64,20 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     written there.
     """
     from sunstage.io import write_json
-    from sunstage.photometric import PhotometricError, _fingerprint, photometric_fit
+    from sunstage.photometric import _fingerprint, photometric_fit
 
     if not config.select:
         return config, {}
     if bool(np.all(inputs.train)):
-        raise PhotometricError(
-            "model selection needs held-out frames: set photometric.holdout_every (the capture "
-            f"has {len(inputs.train)} frames; at least 2 x holdout_every are needed), or "
-            "photometric.select = []"
-        )
+        # Too few frames to hold any out: the config's own choices stand, and the record
+        # says so (the fit command prints it).
+        return config, {
+            "skipped": f"{len(inputs.train)} frames: too few to hold out every "
+            f"{config.holdout_every}th (at least {2 * config.holdout_every} are needed); the "
+            "config's choices are used",
+            "chosen": {name: getattr(config, name) for name in config.select},
+            "seconds": 0.0,
+        }
     fingerprint = _fingerprint(inputs, config)
     if record_path is not None and record_path.is_file():
         saved = json.loads(record_path.read_text())

@@ -113,7 +113,9 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     checkpoint.unlink(missing_ok=True)
     selection_path.unlink(missing_ok=True)
     diagnostics = fit.diagnostics
-    if selection:
+    if selection.get("skipped"):
+        console.print(f"[yellow]model selection skipped:[/yellow] {selection['skipped']}")
+    elif selection:
         choice = ", ".join(f"{k} = {v}" for k, v in selection["chosen"].items())
         console.print(f"model selection (held-out PSNR, {selection['seconds']:.0f} s): {choice}")
     for flag in diagnostics["flags"]:
@@ -167,7 +169,9 @@ def _report(fit, path: Path) -> None:
         f"- Timings (s): {', '.join(f'{k} {v:.1f}' for k, v in fit.timings.items())}",
     ]
     selection = d.get("model_selection")
-    if selection:
+    if selection and selection.get("skipped"):
+        lines.append(f"- Model selection skipped: {selection['skipped']}")
+    elif selection:
         choices = "; ".join(
             f"{name} = {selection['chosen'][name]} ({', '.join(f'{v} {s}' for v, s in by.items())})"
             for name, by in selection["heldout_sample_psnr"].items()

@@ -70,11 +70,12 @@ def test_selection_needs_held_out_frames_and_known_options():
         from_dict(PhotometricConfig, {"select": ["albedo"]})
     with pytest.raises(ConfigError, match="twice"):
         PhotometricConfig(select=("exposure", "exposure"))
-    few = _fake_inputs(n_frames=4, holdout=3)
-    few = dataclasses.replace(few, train=np.ones(4, bool))
-    with pytest.raises(photometric.PhotometricError, match="held-out frames"):
-        model_selection.select_model(few, np.zeros((1, 3), np.int32),
-                                     PhotometricConfig(select=("exposure",)))  # fmt: skip
+    # Too few frames to hold any out: the config's choices stand, and the record says why.
+    few = dataclasses.replace(_fake_inputs(n_frames=4, holdout=3), train=np.ones(4, bool))
+    config = PhotometricConfig(select=("exposure",), exposure=False)
+    chosen, record = model_selection.select_model(few, np.zeros((1, 3), np.int32), config)
+    assert chosen == config and "too few" in record["skipped"]
+    assert record["chosen"] == {"exposure": False}
 
 
 def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
