@@ -871,6 +871,10 @@ def photometric_fit(
         previous_cost = math.inf
         converged = False
         for _ in range(config.alternations):
+            # A step that turns anything non-finite is undone (the state before it is kept),
+            # and the level ends there; two in a row end the fit with an error.
+            kept = (reflectance, lighting, exposure, observed, normal, visibility, robust,
+                    opt_state, damping)  # fmt: skip
             reflectance, lighting, exposure, observed = timed(
                 "linear_blocks", _linear_blocks, samples, normal, reflectance, lighting, visibility,
                 exposure, robust, train, config, n_regions,
@@ -886,11 +890,6 @@ def photometric_fit(
                     config.displacement_smoothness, config.displacement_magnitude,
                     config.displacement_learning_rate, steps_each, config.specular_model,
                 )  # fmt: skip
-                if not bool(jnp.all(jnp.isfinite(d))):
-                    raise PhotometricError(
-                        "the displacement map became non-finite; lower "
-                        "photometric.displacement_learning_rate"
-                    )
                 reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)
                 normal = shading_normals(samples, d)
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
@@ -913,11 +912,25 @@ def photometric_fit(
             visibility = timed("shadows", shadows, lighting.sun_direction)
             cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
                                config.robust_scale)  # fmt: skip
-            if not math.isfinite(cost):
-                raise PhotometricError(
-                    f"the photometric cost became {cost} at alternation {iteration}; check the "
-                    "capture's images for NaN or Inf, or lower photometric.robust_scale"
-                )
+            state_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in
+                               jax.tree.leaves((reflectance, lighting, exposure)))  # fmt: skip
+            if not (math.isfinite(cost) and state_finite):
+                if history and history[-1]["stage"] == "rollback":
+                    raise PhotometricError(
+                        f"the photometric fit turned non-finite twice in a row (alternation "
+                        f"{iteration}); check the capture's images for NaN or Inf, or lower "
+                        "photometric.displacement_learning_rate or robust_scale"
+                    )
+                (reflectance, lighting, exposure, observed, normal, visibility, robust,
+                 opt_state, damping) = kept  # fmt: skip
+                history.append({"stage": "rollback", "level": level_size, "iteration": iteration,
+                                "cost": history[-1]["cost"] if history else math.inf,
+                                "seconds": time.perf_counter() - start,
+                                "sun_direction": np.asarray(lighting.sun_direction).tolist(),
+                                "reason": f"non-finite step (cost {cost}) undone"})  # fmt: skip
+                report(f"alternation {iteration + 1}: a non-finite step was undone", None, None)
+                iteration += 1
+                break
             robust = _robust_weights(pred - samples.color, weight, config.robust_scale)
             history.append({"stage": "alternation", "level": level_size, "iteration": iteration,
                             "cost": cost,

@@ -352,3 +352,31 @@ def test_a_coloured_light_is_told_by_the_skin_it_lit(kelvin, skin, tinted):
     for split in (np.ones(3), light):
         factor = photometric.light_tint(skin * split, light / split)["tint_factor"]
         assert (factor > photometric.TINT_TOLERANCE) == tinted, factor
+
+
+def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch):
+    inputs, _ = _truth_inputs(model, sunny, SMALL)
+    real = photometric._linear_blocks
+    calls = {"n": 0}
+
+    def sometimes_nan(*args, **kwargs):
+        calls["n"] += 1
+        reflectance, lighting, exposure, observed = real(*args, **kwargs)
+        if calls["n"] in bad:
+            reflectance = photometric.Reflectance(
+                reflectance.albedo * np.nan, reflectance.k_s, reflectance.shininess,
+                reflectance.displacement,
+            )  # fmt: skip
+        return reflectance, lighting, exposure, observed
+
+    monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
+    bad = {2}
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
+    stages = [h["stage"] for h in fit.history]
+    assert stages.count("rollback") == 1 and stages[-1] == "alternation"
+    assert np.all(np.isfinite(np.asarray(fit.reflectance.albedo)))
+    assert fit.diagnostics["train_sample_psnr"] > 20.0
+    # Twice in a row (the level's first step after the rollback too): a clear error.
+    calls["n"], bad = 0, {2, 3}
+    with pytest.raises(photometric.PhotometricError, match="non-finite twice in a row"):
+        photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
