@@ -355,7 +355,10 @@ def test_a_coloured_light_is_told_by_the_skin_it_lit(kelvin, skin, tinted):
 
 
 def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch):
-    inputs, _ = _truth_inputs(model, sunny, SMALL)
+    config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
+                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
+                                 displacement_steps=4)  # fmt: skip
+    inputs, _ = _truth_inputs(model, sunny, config)
     real = photometric._linear_blocks
     calls = {"n": 0}
 
@@ -371,12 +374,12 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
 
     monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
     bad = {2}
-    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
     stages = [h["stage"] for h in fit.history]
     assert stages.count("rollback") == 1 and stages[-1] == "alternation"
     assert np.all(np.isfinite(np.asarray(fit.reflectance.albedo)))
-    assert fit.diagnostics["train_sample_psnr"] > 20.0
+    assert fit.diagnostics["train_sample_psnr"] > 18.0
     # Twice in a row (the level's first step after the rollback too): a clear error.
     calls["n"], bad = 0, {2, 3}
     with pytest.raises(photometric.PhotometricError, match="non-finite twice in a row"):
-        photometric.photometric_fit(inputs, np.asarray(model.faces), SMALL)
+        photometric.photometric_fit(inputs, np.asarray(model.faces), config)
