@@ -19,8 +19,11 @@ Writes ``speed_accuracy.json`` and ``speed_accuracy.png``.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import shutil
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -31,13 +34,18 @@ PAPER_EPOCHS = 60
 PAPER_FULL = {"coarse": 2000, "photometric": 4000}
 
 
-def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> float:
-    from sunstage.cli import main
-
+def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> tuple[float, float]:
+    """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``."""
+    command = [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(out),
+               "--config", config, *extra]  # fmt: skip
     start = time.perf_counter()
-    if main(["fit", str(capture), "--out", str(out), "--config", config, *extra]) != 0:
+    process = subprocess.Popen(command)
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    if process.returncode != 0:
         raise RuntimeError(f"sunstage fit --config {config} failed on {capture}")
-    return time.perf_counter() - start
+    # ru_maxrss is in kilobytes on Linux.
+    return time.perf_counter() - start, round(usage.ru_maxrss / 1024**2, 2)
 
 
 def _scores(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
@@ -95,8 +103,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     rows = {}
     for name in CONFIGS:
         fit_dir = work / name
-        wall = _fit(capture, fit_dir, name, "--restart")
-        rows[name] = {"wall_s": round(wall, 1), **_scores(fit_dir, capture, truth_sun)}
+        wall, rss = _fit(capture, fit_dir, name, "--restart")
+        rows[name] = {"wall_s": round(wall, 1), "peak_rss_gb": rss,
+                      **_scores(fit_dir, capture, truth_sun)}  # fmt: skip
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
     coarse_epochs = (2, 6) if quick else PAPER_COARSE_EPOCHS
@@ -116,8 +125,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     shutil.rmtree(paper_dir, ignore_errors=True)
     shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
     config = _paper_config(work, coarse_epochs[0], epochs)
-    wall = _fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart")
-    paper = {"wall_s": round(wall, 1), **_scores(paper_dir, capture, truth_sun)}
+    wall, rss = _fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart")
+    paper = {"wall_s": round(wall, 1), "peak_rss_gb": rss, **_scores(paper_dir, capture, truth_sun)}
     adam_rows = [h for h in json.loads((paper_dir / "fit.json").read_text())["history"]
                  if h["stage"] == "adam"]  # fmt: skip
     first, last = adam_rows[0], adam_rows[-1]
