@@ -13,6 +13,8 @@ the photometric Adam schedule for ``PAPER_EPOCHS`` epochs on the default's coars
 epoch from its history). Its full time is extrapolated; its accuracy is the shortened run's,
 marked as such, which is not what 4,000 epochs would reach.
 
+Each fit runs in its own process (wall time and peak RSS are its own) and is kept: a rerun
+repeats only the fits that did not finish (delete ``speed_accuracy_runs/`` to start over).
 Writes ``speed_accuracy.json`` and ``speed_accuracy.png``.
 """
 
@@ -35,7 +37,13 @@ PAPER_FULL = {"coarse": 2000, "photometric": 4000}
 
 
 def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> tuple[float, float]:
-    """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``."""
+    """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``.
+
+    Resumable: a run that finished before (``out/run.json``) is not repeated."""
+    done = out / "run.json"
+    if done.is_file():
+        record = json.loads(done.read_text())
+        return record["wall_s"], record["peak_rss_gb"]
     command = [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(out),
                "--config", config, *extra]  # fmt: skip
     start = time.perf_counter()
@@ -45,7 +53,11 @@ def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> 
     if process.returncode != 0:
         raise RuntimeError(f"sunstage fit --config {config} failed on {capture}")
     # ru_maxrss is in kilobytes on Linux.
-    return time.perf_counter() - start, round(usage.ru_maxrss / 1024**2, 2)
+    wall, rss = time.perf_counter() - start, round(usage.ru_maxrss / 1024**2, 2)
+    from sunstage.io import write_json
+
+    write_json(done, {"wall_s": round(wall, 2), "peak_rss_gb": rss, "command": command})
+    return wall, rss
 
 
 def _scores(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
@@ -122,8 +134,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     # The photometric schedule on the default's coarse fit: the same geometry, so the two
     # photometric optimisers are compared on equal terms.
     paper_dir = work / "paper"
-    shutil.rmtree(paper_dir, ignore_errors=True)
-    shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
+    if not (paper_dir / "run.json").is_file():
+        shutil.rmtree(paper_dir, ignore_errors=True)
+        shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
     config = _paper_config(work, coarse_epochs[0], epochs)
     wall, rss = _fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart")
     paper = {"wall_s": round(wall, 1), "peak_rss_gb": rss, **_scores(paper_dir, capture, truth_sun)}

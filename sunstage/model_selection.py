@@ -20,6 +20,7 @@ import json
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from sunstage.config import PhotometricConfig
@@ -125,4 +126,8 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     }
     if record_path is not None:
         write_json(record_path, record)
+    # Every candidate compiled its own solver (the config is a static argument), and the
+    # full fit compiles another: drop theirs, or a long process runs out of memory maps
+    # (vm.max_map_count), which LLVM reports as "Cannot allocate memory".
+    jax.clear_caches()
     return dataclasses.replace(config, **chosen), record
