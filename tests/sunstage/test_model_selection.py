@@ -81,13 +81,13 @@ def test_selection_needs_held_out_frames_and_known_options():
 def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
     """A real selection on a small capture whose frames carry 15% exposure jitter."""
     from morphable import load_builtin
-    from tests.sunstage.test_photometric import SMALL, _capture, _truth_inputs
+    from tests.sunstage.photometric_cases import SMALL, synthetic_capture, truth_inputs
 
     model = load_builtin()
-    capture = _capture(tmp_path_factory, model, "jitter", exposure_jitter=0.15)
+    capture = synthetic_capture(tmp_path_factory, model, "jitter", exposure_jitter=0.15)
     config = dataclasses.replace(SMALL, holdout_every=3, select=("exposure",),
                                  select_samples=512, select_texture_size=32)  # fmt: skip
-    inputs, _ = _truth_inputs(model, capture, config)
+    inputs, _ = truth_inputs(model, capture, config)
     _, record = model_selection.select_model(inputs, model.faces, config)
     scores = record["heldout_sample_psnr"]["exposure"]
     assert record["chosen"] == {"exposure": True}, scores

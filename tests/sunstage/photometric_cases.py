@@ -1,0 +1,62 @@
+"""Small photometric-fit cases shared by the photometric and model-selection tests."""
+
+import json
+
+import numpy as np
+import trimesh
+
+from sunstage import photometric
+from sunstage.config import PhotometricConfig
+
+# Small enough for the test suite (a fit in tens of seconds), large enough to be well posed.
+SMALL = PhotometricConfig(
+    samples_per_frame=1024,
+    texture_size=64,
+    sun_candidates=96,
+    search_samples_per_frame=128,
+    texture_levels=2,
+    alternations=4,
+    sun_steps=2,
+    sun_levels=2,
+    displacement_steps=12,
+    shadow_resolution=256,
+    holdout_every=0,
+)
+
+
+def synthetic_capture(tmp_path_factory, model, name, **overrides):
+    """12 frames at 96² rendered with our renderer (the fit's own image model)."""
+    from sunstage.synth.generate import config_for, synthesize
+
+    out = tmp_path_factory.mktemp(name) / "capture"
+    config = config_for(
+        "tiny",
+        renderer="sunstage",
+        frames=12,
+        size=96,
+        texture_size=128,
+        olat=0,
+        other_suns=0,
+        other_skies=0,
+        views=0,
+        **overrides,
+    )
+    synthesize(config, out, model=model)
+    return out
+
+
+def truth_inputs(model, capture_dir, config):
+    """Inputs on the true per-frame meshes: the test is of the photometric solver alone."""
+    from sunstage.capture import load_capture
+
+    capture = load_capture(capture_dir)
+    truth = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
+    verts = np.stack(
+        [
+            np.asarray(trimesh.load(capture_dir / f["mesh"], process=False).vertices, np.float32)
+            for f in truth["frames"]
+        ]
+    )
+    frames = list(capture.frames)
+    cameras = [frame.camera() for frame in frames]
+    return photometric.inputs_from_geometry(model, verts, cameras, frames, config), truth

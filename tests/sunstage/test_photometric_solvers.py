@@ -1,0 +1,119 @@
+"""Photometric solvers beyond the default: the paper's Adam schedule, the Beckmann lobe,
+and a non-finite step undone."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sunstage import photometric
+from sunstage.metrics import angle_deg
+from tests.sunstage.photometric_cases import SMALL, truth_inputs
+
+
+def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, model, tmp_path):
+    """``solver = "adam"``: full-batch Adam on everything, soft shadows differentiated."""
+    from sunstage.config import PhotometricAdam
+
+    config = dataclasses.replace(
+        SMALL, solver="adam", adam=PhotometricAdam(epochs=200, decay_every=150, record_every=10)
+    )
+    inputs, truth = truth_inputs(model, sunny, config)
+    faces = np.asarray(model.faces)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_the_first_checkpoint(name, step, cost):
+        if step is not None and step >= 120:
+            raise Stop
+
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(Stop):
+        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
+                                    progress=stop_after_the_first_checkpoint)  # fmt: skip
+    with np.load(checkpoint) as saved:
+        assert int(saved["epoch"]) == 100
+    messages = []
+    fit = photometric.photometric_fit(
+        inputs, faces, config, checkpoint=checkpoint,
+        progress=lambda name, step, cost: messages.append((name, step)),
+    )  # fmt: skip
+    assert ("resumed the paper schedule at epoch 100", None) in messages
+    steps = [step for name, step in messages if step is not None]
+    assert steps[0] == 101 and steps[-1] == 200
+    costs = [h["cost"] for h in fit.history]
+    assert len(costs) == 20 and all(np.isfinite(costs))
+    assert costs[-1] < 0.9 * costs[0]
+    assert fit.timings["adam_epochs"] == 100  # this call's share; the rest was resumed
+    # It starts from the search's sun and moves it; the soft shadows' gradient is finite.
+    assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 10.0
+    assert np.all(np.asarray(fit.reflectance.k_s) >= 0)
+
+
+def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
+    from sunstage.capture import load_capture
+    from sunstage.coarse import load_coarse_params
+    from sunstage.render_fit import FitRenderer
+    from sunstage.scene_io import load_scene, save_scene
+    from sunstage.truth_fit import write_truth_fit
+
+    config = dataclasses.replace(SMALL, specular_model="beckmann", texture_levels=1,
+                                 alternations=2, displacement_steps=0)  # fmt: skip
+    inputs, _ = truth_inputs(model, sunny, config)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    assert fit.reflectance.specular_model == "beckmann"
+    assert fit.diagnostics["train_sample_psnr"] > 22.0
+    frames = list(load_capture(sunny).frames)
+    params, _ = load_coarse_params(
+        write_truth_fit(sunny, tmp_path / "truth", model) / "coarse" / "params.npz"
+    )
+    save_scene(tmp_path / "fit", fit, model, photometric.neutral_vertices(model, params),
+               config_toml="", frames=frames, coarse_params=params)  # fmt: skip
+    _, reflectance, _, record = load_scene(tmp_path / "fit")
+    assert reflectance.specular_model == "beckmann"
+    assert record["reflectance"]["specular_model"] == "beckmann"
+    # The two lobes light the same scene differently where there is a highlight.
+    camera, verts = frames[0].camera(), inputs.verts[0]
+    sun = (np.asarray(fit.lighting.sun_direction)[None], np.asarray(fit.lighting.sun_rgb)[None])
+    images = {}
+    for name in ("beckmann", "blinn_phong"):
+        shiny = photometric.Reflectance(
+            reflectance.albedo, reflectance.k_s * 0 + 0.5, reflectance.shininess,
+            reflectance.displacement, name,
+        )  # fmt: skip
+        images[name], _ = FitRenderer(model, shiny, fit.regions).render(
+            camera, verts, *sun, np.zeros((9, 3))
+        )
+    assert np.abs(images["beckmann"] - images["blinn_phong"]).max() > 0.02
+
+
+def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch):
+    config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
+                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
+                                 displacement_steps=4)  # fmt: skip
+    inputs, _ = truth_inputs(model, sunny, config)
+    real = photometric._linear_blocks
+    calls = {"n": 0}
+
+    def sometimes_nan(*args, **kwargs):
+        calls["n"] += 1
+        reflectance, lighting, exposure, observed = real(*args, **kwargs)
+        if calls["n"] in bad:
+            reflectance = photometric.Reflectance(
+                reflectance.albedo * np.nan, reflectance.k_s, reflectance.shininess,
+                reflectance.displacement,
+            )  # fmt: skip
+        return reflectance, lighting, exposure, observed
+
+    monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
+    bad = {2}
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    stages = [h["stage"] for h in fit.history]
+    assert stages.count("rollback") == 1 and stages[-1] == "alternation"
+    assert np.all(np.isfinite(np.asarray(fit.reflectance.albedo)))
+    assert fit.diagnostics["train_sample_psnr"] > 18.0
+    # Twice in a row (the level's first step after the rollback too): a clear error.
+    calls["n"], bad = 0, {2, 3}
+    with pytest.raises(photometric.PhotometricError, match="non-finite twice in a row"):
+        photometric.photometric_fit(inputs, np.asarray(model.faces), config)
