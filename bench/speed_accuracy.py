@@ -182,10 +182,10 @@ def _chart(result: dict, path: pathlib.Path) -> None:
 
     rows = result["configs"]
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
-    for name, row in rows.items():
+    for index, (name, row) in enumerate(rows.items()):
         paper = name == "paper"
         seconds = row["full_schedule_s_extrapolated"] if paper else row["wall_s"]
-        style = {"marker": "s" if paper else "o", "markersize": 8,
+        style = {"marker": "s" if paper else "o", "markersize": 8, "color": f"C{index}",
                  "fillstyle": "none" if paper else "full"}  # fmt: skip
         label = f"paper ({row['epochs_run']} epochs run, time extrapolated)" if paper else name
         left.plot([seconds], [row["relight_psnr_aligned"]], linestyle="", label=label, **style)
@@ -194,7 +194,8 @@ def _chart(result: dict, path: pathlib.Path) -> None:
             along = row["sun_error_along_history"]
             offset = row["wall_s"] - row["timings"]["photometric_total"]
             right.plot([offset + a["seconds"] for a in along],
-                       [a["sun_error_deg"] for a in along], "-", alpha=0.4)  # fmt: skip
+                       [a["sun_error_deg"] for a in along], "-", color=f"C{index}",
+                       alpha=0.4)  # fmt: skip
     for axis in (left, right):
         axis.set_xscale("log")
         axis.set_xlabel("wall time, seconds (this CPU)")
