@@ -57,6 +57,7 @@ from sunstage.capture import MASK_SKIN, triangle_mask_values
 from sunstage.coarse import _flat_frames, _posed_vertices, with_focal
 from sunstage.config import PhotometricConfig
 from sunstage.errors import SunstageError
+from sunstage.metrics import angle_deg
 from sunstage.params import CoarseParams
 
 # Specular regions, in priority order (a triangle takes the first region it belongs to);
@@ -895,20 +896,10 @@ def photometric_fit(
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
             sun_before = lighting.sun_direction
             for _ in range(config.sun_steps if level < config.sun_levels else 0):
-                step, before = timed("sun_steps", _direction_step, samples, normal,
-                                     reflectance, lighting, visibility, exposure, robust,
-                                     damping, config)  # fmt: skip
-                direction = _moved(lighting.sun_direction, step)
-                projected, moved = _project_jit(samples, normal, reflectance, direction,
-                                                visibility, exposure, robust, config)  # fmt: skip
-                after, _ = _cost(
-                    samples, normal, projected, moved, visibility, exposure, robust, None
-                )
-                if after <= float(before):
-                    lighting, reflectance = moved, projected
-                    damping = max(damping / 3, 1e-6)
-                else:
-                    damping *= 10
+                lighting, reflectance, damping = timed(
+                    "sun_steps", _damped_sun_step, samples, normal, reflectance, lighting,
+                    visibility, exposure, robust, damping, config,
+                )  # fmt: skip
             visibility = timed("shadows", shadows, lighting.sun_direction)
             cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
                                config.robust_scale)  # fmt: skip
@@ -937,7 +928,8 @@ def photometric_fit(
                             "seconds": time.perf_counter() - start,
                             "sun_direction": np.asarray(lighting.sun_direction).tolist(),
                             "sun_free": level < config.sun_levels and config.sun_steps > 0,
-                            "sun_step_deg": _angle_deg(sun_before, lighting.sun_direction),
+                            "sun_step_deg": round(float(angle_deg(sun_before,
+                                                                  lighting.sun_direction)), 4),
                             })  # fmt: skip
             report(f"alternations at {level_size}² texels", iteration + 1, cost)
             iteration += 1
@@ -963,10 +955,19 @@ def photometric_fit(
                       start, scores_only)  # fmt: skip
 
 
-def _angle_deg(a, b) -> float:
-    """Angle between unit vectors, in degrees (float64: float32's arccos near 1 is ~0.02°)."""
-    cos = float(np.dot(np.asarray(a, np.float64), np.asarray(b, np.float64)))
-    return round(math.degrees(math.acos(max(-1.0, min(1.0, cos)))), 4)
+def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
+                     damping: float, config: PhotometricConfig):  # fmt: skip
+    """Return ``(lighting, reflectance, damping)`` after one damped Gauss-Newton step of
+    the sun direction (:func:`_direction_step`), kept only if it lowers the cost."""
+    step, before = _direction_step(samples, normal, reflectance, lighting, visibility, exposure,
+                                   robust, damping, config)  # fmt: skip
+    direction = _moved(lighting.sun_direction, step)
+    projected, moved = _project_jit(samples, normal, reflectance, direction, visibility, exposure,
+                                    robust, config)  # fmt: skip
+    after, _ = _cost(samples, normal, projected, moved, visibility, exposure, robust, None)
+    if after <= float(before):  # False for a NaN step too: it is rejected
+        return moved, projected, max(damping / 3, 1e-6)
+    return lighting, reflectance, damping * 10
 
 
 def settled(history: list[dict], config: PhotometricConfig) -> dict:
@@ -1081,21 +1082,14 @@ def _jackknife_sun_deg(
         weights = robust * jnp.asarray(keep, robust.dtype)[:, None]
         current, refl, damping = lighting, reflectance, 1e-3
         for _ in range(steps):
-            step, before = _direction_step(samples, normal, refl, current, visibility, exposure,
-                                           weights, damping, config)  # fmt: skip
-            direction = _moved(current.sun_direction, step)
-            projected, moved = _project_jit(samples, normal, refl, direction, visibility,
-                                            exposure, weights, config)  # fmt: skip
-            after, _ = _cost(samples, normal, projected, moved, visibility, exposure, weights, None)
-            if after <= float(before):
-                current, refl, damping = moved, projected, max(damping / 3, 1e-6)
-            else:
-                damping *= 10
+            current, refl, damping = _damped_sun_step(
+                samples, normal, refl, current, visibility, exposure, weights, damping, config
+            )
         directions.append(np.asarray(current.sun_direction, np.float64))
     directions = np.stack(directions)
     mean = directions.mean(axis=0)
     mean /= np.linalg.norm(mean)
-    angles = np.radians([_angle_deg(d / np.linalg.norm(d), mean) for d in directions])
+    angles = np.radians(angle_deg(directions, mean[None]))
     return math.degrees(math.sqrt((folds - 1) / folds * float(np.sum(angles**2))))
 
 

@@ -36,12 +36,12 @@ from renderer.geometry import safe_normalize
 from renderer.interpolate import sample_texture
 from renderer.shadow import shadow_map, sun_visibility
 from sunstage.config import PhotometricConfig
+from sunstage.metrics import angle_deg
 from sunstage.photometric import (
     FitInputs,
     Lighting,
     PhotometricError,
     Reflectance,
-    _angle_deg,
     _Shadows,
     finish_fit,
     render_samples,
@@ -198,7 +198,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
             history.append({"stage": "adam", "iteration": done, "cost": loss,
                             "seconds": time.perf_counter() - start,
                             "sun_direction": sun.tolist(), "sun_free": True,
-                            "sun_step_deg": _angle_deg(previous, sun)})  # fmt: skip
+                            "sun_step_deg": round(float(angle_deg(previous, sun)), 4)})  # fmt: skip
         report("paper schedule (Adam)", done, loss)
         if saver and (done % 100 == 0):
             saver.save({

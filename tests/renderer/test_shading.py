@@ -5,6 +5,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from renderer.shading import (
     beckmann,
@@ -46,7 +47,8 @@ def test_blinn_phong_matches_closed_form():
     assert (cos_l == 0).any()  # some points face away and must be black
 
 
-def test_blinn_phong_gradients_match_finite_differences():
+@pytest.mark.parametrize("lobe", [blinn_phong, beckmann], ids=["blinn_phong", "beckmann"])
+def test_shading_gradients_match_finite_differences(lobe):
     rng = np.random.default_rng(1)
     n = jnp.asarray(_unit(rng.normal(size=(32, 3)) + [0, 0, 2]), jnp.float32)
     v = jnp.asarray(_unit(rng.normal(size=(32, 3)) * 0.3 + [0, 0, 1]), jnp.float32)
@@ -59,10 +61,11 @@ def test_blinn_phong_gradients_match_finite_differences():
 
     def loss(a):
         l = a["light_dir"] / jnp.linalg.norm(a["light_dir"])
-        d, s = blinn_phong(a["albedo"], a["k_s"], a["shininess"], n, v, l[None], jnp.ones((1, 3)))
+        d, s = lobe(a["albedo"], a["k_s"], a["shininess"], n, v, l[None], jnp.ones((1, 3)))
         return jnp.sum(d + s)
 
     grads = jax.grad(loss)(args)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads.values())
     for name, value in args.items():
         direction = jnp.asarray(rng.normal(size=value.shape), jnp.float32)
         step = 1e-3 * (10.0 if name == "shininess" else 1.0)
@@ -111,33 +114,6 @@ def test_beckmann_matches_the_microfacet_closed_form():
     peak_b = beckmann(jnp.zeros(3), 1.0, 30.0, jnp.array([0.0, 0, 1]), jnp.array([0.0, 0, 1]),
                       jnp.array([0.0, 0, 1]), jnp.ones(3))[1][0]  # fmt: skip
     assert abs(float(peak_b) - 32 / (2 * np.pi) / 4) < 1e-3
-
-
-def test_beckmann_gradients_match_finite_differences():
-    rng = np.random.default_rng(5)
-    n = jnp.asarray(_unit(rng.normal(size=(32, 3)) + [0, 0, 2]), jnp.float32)
-    v = jnp.asarray(_unit(rng.normal(size=(32, 3)) * 0.3 + [0, 0, 1]), jnp.float32)
-    args = {
-        "k_s": jnp.asarray(rng.uniform(0.1, 1, 32), jnp.float32),
-        "shininess": jnp.asarray(rng.uniform(5, 40, 32), jnp.float32),
-        "light_dir": jnp.asarray(_unit([0.3, 0.2, 1.0]), jnp.float32),
-    }
-
-    def loss(a):
-        l = a["light_dir"] / jnp.linalg.norm(a["light_dir"])
-        _, s = beckmann(jnp.zeros(3), a["k_s"], a["shininess"], n, v, l[None], jnp.ones((1, 3)))
-        return jnp.sum(s)
-
-    grads = jax.grad(loss)(args)
-    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads.values())
-    for name, value in args.items():
-        direction = jnp.asarray(rng.normal(size=value.shape), jnp.float32)
-        step = 1e-3 * (10.0 if name == "shininess" else 1.0)
-        plus = {**args, name: value + step * direction}
-        minus = {**args, name: value - step * direction}
-        numeric = (loss(plus) - loss(minus)) / (2 * step)
-        analytic = float(jnp.sum(grads[name] * direction))
-        assert abs(numeric - analytic) <= 2e-2 * abs(analytic) + 1e-3, name
 
 
 def test_env_directions_follow_the_convention_and_solid_angles_sum_to_4pi():
