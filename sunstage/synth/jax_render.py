@@ -28,7 +28,7 @@ from renderer.interpolate import interpolate, sample_texture
 from renderer.rasterize import rasterize, tile_count
 from renderer.shading import blinn_phong, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
-from sunstage.capture import triangle_mask_values
+from sunstage.capture import MASK_IGNORE, triangle_mask_values
 
 SHADOW_RESOLUTION = 1024
 
@@ -112,23 +112,30 @@ class JaxHead:
         return fragments, pos_h, normal, uv, points
 
     def _gbuffer_impl(self, camera, verts, *, budget, use_maps):
-        fragments, _, normal, _, points = self._surface(camera, verts, budget, use_maps)
+        fragments, pos_h, normal, _, points = self._surface(camera, verts, budget, use_maps)
         covered = fragments.mask
         values = self.mask_values[jnp.maximum(fragments.triangle_id, 0)]
-        mask = jnp.where(covered, values, 0)
+        # Where the nearest surface is a back face (the inside of an eyelid's fold, seen past
+        # its rim) the image shows that back face, black under Mitsuba's one-sided BSDFs,
+        # while culled rasterization (this G-buffer, and every fit) sees the skin behind it:
+        # such pixels are not skin measurements.
+        _, depth = camera.project(verts)
+        nearest = rasterize(pos_h, depth, self.faces, camera.resolution, max_tiles=budget)
+        back_face = nearest.mask & (nearest.triangle_id != fragments.triangle_id)
+        mask = jnp.where(covered, jnp.where(back_face, MASK_IGNORE, values), 0)
         # Pixels on the silhouette see head and background: ignore them.
         inside = covered
         ring = jnp.zeros_like(covered)
         for axis in (0, 1):
             for shift in (1, -1):
                 ring = ring | (jnp.roll(inside, shift, axis=axis) != inside)
-        mask = jnp.where(ring, 128, mask)
+        mask = jnp.where(ring, MASK_IGNORE, mask)
         return {
-            "triangle_id": fragments.triangle_id,
+            "triangle_id": jnp.where(nearest.mask, fragments.triangle_id, -1),
             "mask": mask.astype(jnp.uint8),
             "normal": jnp.where(covered[..., None], normal, 0.0),
             "points": points,
-            "overflow": fragments.overflow,
+            "overflow": fragments.overflow | nearest.overflow,
         }
 
     def gbuffer(self, camera, verts, *, use_maps: bool = True) -> dict:

@@ -210,3 +210,57 @@ def test_diffuse_frame_mitsuba_matches_ours():
     noise, score = psnr(again, reference), psnr(ours, 0.5 * (reference + again))
     print(f"diffuse frame: ours vs Mitsuba {score:.2f} dB (Mitsuba seed-to-seed {noise:.1f} dB)")
     assert score >= 35.0
+
+
+def test_skin_pixels_see_the_front_of_the_surface():
+    """The skin mask marks no pixel where the camera's first hit is a back face.
+
+    Mitsuba intersects each pixel-centre ray with the uncull'd mesh; where it meets the
+    back of the surface first (the inside of an eyelid's fold, seen past its rim), the
+    image shows that back face (black under a one-sided BSDF), not the skin that culled
+    rasterization finds behind it. A frontal view shows such pixels around both eyes.
+    """
+    from morphable import load_builtin
+    from renderer.camera import pinhole_from_c2w_gl
+    from sunstage.synth.generate import _look_at
+    from sunstage.synth.jax_render import JaxHead, _ray_directions
+    from sunstage.synth.mitsuba_render import MitsubaHead, _mi
+    from sunstage.synth.subject import make_subject
+
+    size = 160
+    model = load_builtin()
+    subject = make_subject(model, np.random.default_rng(0), 256)
+    verts = subject.vertices(model)
+    target = np.array([0.0, 0.035, 0.06])
+    c2w = _look_at(target + np.array([0.0, 0.07, 0.5]), target)
+    camera = pinhole_from_c2w_gl(c2w, 1.7 * size, 1.7 * size, size / 2, size / 2, size, size)
+    mask = JaxHead(model, subject, width=size, height=size).gbuffer(camera, verts)["mask"]
+
+    mi = _mi()
+    head = MitsubaHead(model, subject, width=size, height=size)
+    scene = head.scene("none", {}, max_depth=1, show_background=False)
+    params = mi.traverse(scene)
+    params["head.vertex_positions"] = type(params["head.vertex_positions"])(
+        np.ascontiguousarray(verts[head.vertex_of], np.float32).ravel()
+    )
+    params.update()
+    directions = np.asarray(_ray_directions(camera)).reshape(-1, 3)
+    origin = c2w[:3, 3]
+    if mi.variant().startswith("scalar"):
+        hits = [scene.ray_intersect(mi.Ray3f(mi.Point3f(*origin), mi.Vector3f(*d)))
+                for d in directions]  # fmt: skip
+        valid = np.array([bool(h.is_valid()) for h in hits])
+        normals = np.array([list(h.n) for h in hits], np.float64)
+    else:
+        ray = mi.Ray3f(
+            mi.Point3f(*(mi.Float(np.full(len(directions), c, np.float32)) for c in origin)),
+            mi.Vector3f(*(mi.Float(directions[:, i].astype(np.float32)) for i in range(3))),
+        )
+        hit = scene.ray_intersect(ray)
+        valid = np.array(hit.is_valid(), dtype=bool)
+        normals = np.stack([np.array(hit.n[i], np.float64) for i in range(3)], -1)
+    facing = np.sum(normals * directions, axis=-1)
+    back_face = (valid & (facing > 0)).reshape(size, size)
+    around_eyes = back_face & (mask > 0)
+    assert around_eyes.sum() >= 20  # the check below is about real pixels
+    assert not np.any(back_face & (mask == 255))
