@@ -144,11 +144,15 @@ class PhotometricAdam:
     displacement: float = 1e-4
     exposure: float = 1e-3
     record_every: int = 10  # epochs between history entries (cost, sun, time)
+    checkpoint_every: int = 100  # epochs between checkpoints (a killed fit resumes there)
 
     def __post_init__(self):
-        if self.epochs < 1 or self.decay_every < 1 or self.record_every < 1:
-            raise ConfigError("photometric.adam.epochs, decay_every, record_every must be >= 1")
-        rates = dataclasses.astuple(self)[2:-1]
+        steps = (self.epochs, self.decay_every, self.record_every, self.checkpoint_every)
+        if min(steps) < 1:
+            raise ConfigError(
+                "photometric.adam.epochs, decay_every, record_every, checkpoint_every must be >= 1"
+            )
+        rates = dataclasses.astuple(self)[2:-2]
         if min(rates) <= 0:
             raise ConfigError("photometric.adam learning rates must be positive")
 

@@ -140,7 +140,8 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
              search_costs, candidates, timings: dict, start: float, report, saver,
              resumed):  # fmt: skip
     """Run the paper's schedule from the search's sun ``direction`` and the mean-colour
-    albedo; return the ``SceneFit``. Checkpoints every 100 epochs through ``saver``."""
+    albedo; return the ``SceneFit``. Checkpoints every ``checkpoint_every`` epochs through
+    ``saver``."""
     samples = inputs.samples
     train = jnp.asarray(inputs.train)
     weight = samples.weight * train[:, None]
@@ -200,7 +201,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
                             "sun_direction": sun.tolist(), "sun_free": True,
                             "sun_step_deg": round(float(angle_deg(previous, sun)), 4)})  # fmt: skip
         report("paper schedule (Adam)", done, loss)
-        if saver and (done % 100 == 0):
+        if saver and (done % schedule.checkpoint_every == 0):
             saver.save({
                 "search_costs": search_costs, "epoch": done, "history": json.dumps(history),
                 **{f"param_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(params))},

@@ -7,6 +7,22 @@ jax.config.update("jax_enable_x64", False)
 
 import pytest  # noqa: E402
 
+# The longest test files first, so that the two CI workers (one file each at a time) finish
+# together instead of one running a long file alone at the end. Measured in a two-worker
+# run: 390, 300, 240, 170 and 150 seconds.
+LONGEST_FIRST = (
+    "tests/sunstage/test_photometric.py",
+    "tests/sunstage/test_photometric_solvers.py",
+    "tests/sunstage/test_cli.py",
+    "tests/sunstage/test_lightstage.py",
+    "tests/sunstage/test_coarse.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
 
 @pytest.fixture(scope="session")
 def truth_fit_dir(tmp_path_factory):

@@ -16,7 +16,9 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, 
     from sunstage.config import PhotometricAdam
 
     config = dataclasses.replace(
-        SMALL, solver="adam", adam=PhotometricAdam(epochs=200, decay_every=150, record_every=10)
+        SMALL,
+        solver="adam",
+        adam=PhotometricAdam(epochs=40, decay_every=30, record_every=2, checkpoint_every=20),
     )
     inputs, truth = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
@@ -25,7 +27,7 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, 
         pass
 
     def stop_after_the_first_checkpoint(name, step, cost):
-        if step is not None and step >= 120:
+        if step is not None and step >= 25:
             raise Stop
 
     checkpoint = tmp_path / "checkpoint.npz"
@@ -33,19 +35,19 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, 
         photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
                                     progress=stop_after_the_first_checkpoint)  # fmt: skip
     with np.load(checkpoint) as saved:
-        assert int(saved["epoch"]) == 100
+        assert int(saved["epoch"]) == 20
     messages = []
     fit = photometric.photometric_fit(
         inputs, faces, config, checkpoint=checkpoint,
         progress=lambda name, step, cost: messages.append((name, step)),
     )  # fmt: skip
-    assert ("resumed the paper schedule at epoch 100", None) in messages
+    assert ("resumed the paper schedule at epoch 20", None) in messages
     steps = [step for name, step in messages if step is not None]
-    assert steps[0] == 101 and steps[-1] == 200
+    assert steps[0] == 21 and steps[-1] == 40
     costs = [h["cost"] for h in fit.history]
     assert len(costs) == 20 and all(np.isfinite(costs))
     assert costs[-1] < 0.9 * costs[0]
-    assert fit.timings["adam_epochs"] == 100  # this call's share; the rest was resumed
+    assert fit.timings["adam_epochs"] == 20  # this call's share; the rest was resumed
     # It starts from the search's sun and moves it; the soft shadows' gradient is finite.
     assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < 10.0
     assert np.all(np.asarray(fit.reflectance.k_s) >= 0)
