@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import time
 
 import numpy as np
 
@@ -40,16 +39,14 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     import matplotlib.pyplot as plt
 
     from bench.coarse import _capture
-    from sunstage.cli import main
+    from bench.speed_accuracy import RUNS, _fit
     from sunstage.evaluate import evaluate
     from sunstage.io import write_bytes_from_figure, write_json
 
     capture_dir = _capture(quick, out_dir)
-    fit_dir = out_dir / "photometric_fit"
-    start = time.perf_counter()
-    if main(["fit", str(capture_dir), "--out", str(fit_dir), "--restart"]) != 0:
-        raise RuntimeError(f"sunstage fit failed on {capture_dir}")
-    wall = time.perf_counter() - start
+    # The same fit as speed_accuracy's `default` (whichever runs first makes it).
+    fit_dir = out_dir / RUNS / "default"
+    wall, peak_rss_gb = _fit(capture_dir, fit_dir, "default", "--restart")
     record = json.loads((fit_dir / "fit.json").read_text())
     metrics = evaluate(fit_dir, capture_dir, fit_dir / "evaluation")
     groups = metrics["groups"]
@@ -65,6 +62,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "capture": str(capture_dir.name),
         "frames": len(record["exposure"]),
         "seconds": {"wall": round(wall, 1), **record["timings"]},
+        "peak_rss_gb": peak_rss_gb,
         "sun_error_deg": metrics["sun_error_deg"],
         "sun_direction_std_deg": diagnostics["sun_direction_std_deg"],
         "flags": diagnostics["flags"],

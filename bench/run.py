@@ -1,7 +1,8 @@
 """``make bench``: run every benchmark, write JSON under ``bench/results/``.
 
 Resumable: a benchmark whose JSON already exists is skipped unless ``--force`` (each one
-writes its file atomically, so an interrupted run leaves no half-written result).
+writes its file atomically, so an interrupted run leaves no half-written result; the long
+ones also keep each finished fit). Ends by writing the report page, ``report.md``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ BENCHMARKS = (
     "prepare",
     "speed_accuracy",
     "presets",
+    "ablations",
+    "stability",
 )
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
@@ -32,9 +35,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (minutes)")
     parser.add_argument("--force", action="store_true", help="rerun benchmarks that have results")
     parser.add_argument("--only", nargs="*", choices=BENCHMARKS, help="run just these")
-    parser.add_argument("--out", type=pathlib.Path, default=RESULTS, help="results folder")
+    parser.add_argument(
+        "--out", type=pathlib.Path,
+        help=f"results folder (default {RESULTS}, with --quick its quick/ subfolder)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = RESULTS / "quick" if args.quick else RESULTS
     args.out.mkdir(parents=True, exist_ok=True)
+    times_file = args.out / "bench_times.json"
+    times = json.loads(times_file.read_text()) if times_file.is_file() else {}
+    from sunstage.io import write_json
+
     for name in args.only or BENCHMARKS:
         result_file = args.out / f"{name}.json"
         if result_file.exists() and not args.force:
@@ -43,8 +55,14 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         print(f"{name}: running{' (quick)' if args.quick else ''} ...", flush=True)
         result = importlib.import_module(f"bench.{name}").run(args.quick, args.out)
-        print(f"{name}: done in {time.perf_counter() - start:.0f} s -> {result_file}")
+        seconds = time.perf_counter() - start
+        print(f"{name}: done in {seconds:.0f} s -> {result_file}")
+        times[name] = round(seconds, 1)
+        write_json(times_file, times)
         print(json.dumps(result, indent=1, default=str)[:2000])
+    from bench.report import write_report
+
+    print(f"report: {write_report(args.out)}")
     return 0
 
 

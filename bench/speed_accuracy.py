@@ -34,17 +34,22 @@ CONFIGS = ("fast", "default", "accurate")
 PAPER_COARSE_EPOCHS = (10, 40)
 PAPER_EPOCHS = 60
 PAPER_FULL = {"coarse": 2000, "photometric": 4000}
+RUNS = "speed_accuracy_runs"  # one folder per fit, kept between runs
 
 
-def _fit(capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str) -> tuple[float, float]:
+def _fit(
+    capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str,
+    launcher: tuple[str, ...] = ("sunstage.cli",),
+) -> tuple[float, float]:  # fmt: skip
     """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``.
 
-    Resumable: a run that finished before (``out/run.json``) is not repeated."""
+    ``launcher``: the module (and its leading arguments) that runs the CLI. Resumable: a
+    run that finished before (``out/run.json``) is not repeated."""
     done = out / "run.json"
     if done.is_file():
         record = json.loads(done.read_text())
         return record["wall_s"], record["peak_rss_gb"]
-    command = [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(out),
+    command = [sys.executable, "-m", *launcher, "fit", str(capture), "--out", str(out),
                "--config", config, *extra]  # fmt: skip
     start = time.perf_counter()
     process = subprocess.Popen(command)
@@ -110,7 +115,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     capture = _capture(quick, out_dir)
     truth = json.loads((capture / "ground_truth" / "scene.json").read_text())
     truth_sun = truth["sun"]["direction"]
-    work = out_dir / "speed_accuracy_runs"
+    work = out_dir / RUNS
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for name in CONFIGS:

@@ -11,7 +11,8 @@ from sunstage.errors import SunstageError
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
 # subcommand and sets ``func`` (taking the parsed namespace, returning an exit code).
 COMMAND_MODULES = (
-    "demo", "evaluate", "export", "fit", "model", "olat", "prepare", "relight", "synth", "view",
+    "bench", "demo", "evaluate", "export", "fit", "model", "olat", "prepare", "relight", "synth",
+    "view",
 )  # fmt: skip
 
 

@@ -1,0 +1,168 @@
+"""One page collecting every benchmark's charts and tables: ``bench/results/report.md``.
+
+Built from the JSON files under the results folder (whichever exist; a missing one is
+named, with the command that makes it), so it is regenerated, never edited. Images are
+linked relative to the page.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import pathlib
+import platform
+
+ORDER = (
+    "speed_accuracy",
+    "ablations",
+    "stability",
+    "presets",
+    "photometric",
+    "coarse",
+    "render",
+    "relight",
+    "synth",
+    "prepare",
+    "model",
+)
+
+
+def _summary_line(name: str) -> str:
+    doc = importlib.import_module(f"bench.{name}").__doc__ or ""
+    return " ".join(doc.strip().split("\n\n")[0].split())
+
+
+def _number(value) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
+    return str(value)
+
+
+def _scalars(record: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """Flatten the scalar leaves of a result (lists and long histories left out)."""
+    rows = []
+    for key, value in record.items():
+        if isinstance(value, dict):
+            rows += _scalars(value, f"{prefix}{key}.")
+        elif isinstance(value, (int, float, str, bool)) or value is None:
+            rows.append((f"{prefix}{key}", _number(value)))
+    return rows
+
+
+def _speed_accuracy(result: dict) -> list[str]:
+    lines = [
+        "| config | wall time | peak RSS | relight PSNR | HDRI PSNR | view PSNR | sun error "
+        "| flags |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, row in result["configs"].items():
+        seconds = row.get("full_schedule_s_extrapolated", row["wall_s"])
+        note = " (extrapolated)" if "full_schedule_s_extrapolated" in row else ""
+        lines.append(
+            f"| {name} | {seconds:.0f} s{note} | {row['peak_rss_gb']} GB | "
+            f"{_number(row['relight_psnr_aligned'])} | "
+            f"{_number(row['relight_hdri_psnr_aligned'])} | "
+            f"{_number(row['view_psnr_aligned'])} | {_number(row['sun_error_deg'])}° | "
+            f"{', '.join(row['flags']) or '—'} |"
+        )
+    lines += [
+        "",
+        f"The paper's schedule takes {result['paper_over_default_time']}× the default's time; "
+        f"the default's relighting PSNR is {result['default_minus_paper_relight_psnr']:+.2f} dB "
+        "against the shortened paper run's.",
+    ]
+    return lines
+
+
+def _ablations(result: dict) -> list[str]:
+    from bench.ablations import table
+
+    return table(result).splitlines()
+
+
+def _stability(result: dict) -> list[str]:
+    summary = result["summary"]
+    lines = [
+        "| condition | level | runs | success | flag recall | false flags |",
+        "|---|---|---|---|---|---|",
+    ]
+    for condition, levels in summary["by_condition"].items():
+        for level, rates in levels.items():
+            lines.append(
+                f"| {condition} | {level} | {rates['runs']} | {_number(rates['success_rate'])} | "
+                f"{_number(rates['flag_recall'])} | {_number(rates['false_flag_rate'])} |"
+            )
+    nominal, perturbed = summary["nominal"], summary["perturbed"]
+    lines += [
+        "",
+        f"Nominal: success {_number(nominal['success_rate'])} of {nominal['runs']} seeds, "
+        f"flagged {_number(summary['nominal_flagged_rate'])}. Perturbed: success "
+        f"{_number(perturbed['success_rate'])}, flag recall {_number(perturbed['flag_recall'])} "
+        f"over {perturbed['failures']} failures.",
+    ]
+    return lines
+
+
+def _presets(result: dict) -> list[str]:
+    lines = [
+        "| preset | flags | expected | sun-to-sky | tint | sun error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, row in result["presets"].items():
+        lines.append(
+            f"| {name} | {', '.join(row['flags']) or '—'} | {row['expected_flag'] or '—'} | "
+            f"{_number(row['sun_to_sky_ratio'])} | {_number(row['light_tint'])} | "
+            f"{_number(row['sun_error_deg'])}° |"
+        )
+    return lines
+
+
+SPECIAL = {
+    "speed_accuracy": _speed_accuracy,
+    "ablations": _ablations,
+    "stability": _stability,
+    "presets": _presets,
+}
+
+
+def write_report(out_dir: pathlib.Path) -> pathlib.Path:
+    """Write ``out_dir/report.md`` from the results there; return its path."""
+    from sunstage.io import write_text
+
+    out_dir = pathlib.Path(out_dir)
+    lines = [
+        "# sunstage benchmarks",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {platform.system()}; "
+        "regenerate with `make bench` (or `sunstage bench`); `--quick` for the short version.",
+        "",
+    ]
+    times_file = out_dir / "bench_times.json"
+    if times_file.is_file():
+        times = json.loads(times_file.read_text())
+        lines += ["| benchmark | seconds (last run) |", "|---|---|"]
+        lines += [f"| {name} | {seconds:.0f} |" for name, seconds in times.items()]
+        lines += [f"| total | {sum(times.values()):.0f} |", ""]
+    for name in ORDER:
+        lines += [f"## {name}", "", _summary_line(name), ""]
+        path = out_dir / f"{name}.json"
+        if not path.is_file():
+            lines += [f"*Not run yet:* `python -m bench.run --only {name}`.", ""]
+            continue
+        result = json.loads(path.read_text())
+        if result.get("quick"):
+            lines += ["*Quick run (reduced sizes): not the full benchmark's figures.*", ""]
+        if name in SPECIAL:
+            lines += SPECIAL[name](result)
+        else:
+            lines += ["| figure | value |", "|---|---|"]
+            lines += [f"| `{k}` | {v} |" for k, v in _scalars(result) if k != "quick"]
+        chart = out_dir / f"{name}.png"
+        if chart.is_file():
+            lines += ["", f"![{name}]({chart.name})"]
+        lines.append("")
+    report = out_dir / "report.md"
+    write_text(report, "\n".join(lines))
+    return report

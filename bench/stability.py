@@ -1,0 +1,308 @@
+"""Stability where such methods fail: sweeps of the capture conditions, several seeds each.
+
+Each condition changes one thing about a nominal capture (the ``standard`` preset at
+``SIZE``² with ``FRAMES`` frames; quick: fewer frames at 96², fewer levels and seeds):
+
+- sun-to-sky ratio, down to the ``overcast`` preset's sky;
+- the sun's colour temperature, 2500-10000 K (the sky keeps its own);
+- rotation coverage, 360/180/90/45 degrees;
+- frame count;
+- image noise (the generator's sensor noise, as a multiple of the nominal);
+- landmark noise, Gaussian, in pixels, added to the capture's landmarks;
+- a bad initialisation: each frame's PnP head pose rotated by a random angle about a random
+  axis before the coarse fit starts (:func:`_perturbed_fit`).
+
+Every capture is rendered by Mitsuba with its own seed (subject, noise, jitter), fitted by
+``sunstage fit --config CONFIG`` in its own process and scored by ``sunstage evaluate``.
+Success is the issue's: sun direction error <= 5 degrees and relighting PSNR (aligned,
+OLAT and new-sun test frames) >= 26 dB. A fit that fails should say so: a failure counts as
+flagged when ``diagnostics.flags`` is not empty. Reported per condition: success rate, flag
+recall (flagged failures / failures) and false flags (flagged successes / successes).
+
+Resumable: captures and finished fits are kept under ``stability_runs/``. Writes
+``stability.json`` and ``stability.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import sys
+
+import numpy as np
+
+CONFIG = "default"
+SIZE, FRAMES = 128, 48
+SUN_ERROR_MAX_DEG = 5.0
+RELIGHT_PSNR_MIN = 26.0
+
+# (condition, level label, generator overrides, perturbation of the capture or the start).
+LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
+    "sun_to_sky": [
+        ("3.3 (nominal)", {}, {}),
+        ("1.0", dict(sun_irradiance=1.5, sky_irradiance=1.5), {}),
+        ("overcast", dict(sky="overcast", sun_irradiance=0.2, sky_irradiance=2.5), {}),
+    ],
+    "sun_kelvin": [
+        ("2500 K", dict(kelvin=2500.0), {}),
+        ("5600 K (nominal)", {}, {}),
+        ("10000 K", dict(kelvin=10000.0), {}),
+    ],
+    "rotation": [
+        ("360° (nominal)", {}, {}),
+        ("90°", dict(rotation_deg=90.0), {}),
+        ("45°", dict(rotation_deg=45.0), {}),
+    ],
+    "frames": [
+        (f"{FRAMES} (nominal)", {}, {}),
+        ("20", dict(frames=20), {}),
+        ("8", dict(frames=8), {}),
+    ],
+    "image_noise": [
+        ("1x (nominal)", {}, {}),
+        ("4x", dict(noise=4.0), {}),
+    ],
+    "landmark_noise": [
+        ("0 px (nominal)", {}, {}),
+        ("3 px", {}, dict(landmark_noise_px=3.0)),
+    ],
+    "initial_pose": [
+        ("PnP (nominal)", {}, {}),
+        ("20°", {}, dict(initial_rotation_deg=20.0)),
+    ],
+}
+# Quick: the harshest level of each condition, one seed; two nominal seeds.
+QUICK_LEVELS = {condition: (len(levels) - 1,) for condition, levels in LEVELS.items()}
+QUICK_LEVELS["sun_kelvin"] = (0,)
+NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
+QUICK = dict(size=96, frames=16, nominal_seeds=(0, 1), seeds=(0,))
+# Test frames: OLAT, new suns and HDRIs (what the relighting PSNR averages); no views.
+TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
+
+
+def _capture(work: pathlib.Path, overrides: dict, seed: int, size: int, frames: int):
+    from sunstage.synth.generate import config_for, synthesize
+
+    values = dict(frames=frames, size=size, seed=seed, **TEST_FRAMES, **overrides)
+    key = "_".join(f"{k}={v}" for k, v in sorted(values.items()) if k not in TEST_FRAMES)
+    folder = work / "captures" / key
+    if not (folder / "transforms.json").is_file():
+        synthesize(config_for("standard", **values), folder)
+    return folder
+
+
+def _noisy_landmarks(capture: pathlib.Path, sigma_px: float, seed: int) -> pathlib.Path:
+    """Return a copy of ``capture`` (images linked) whose landmarks carry Gaussian noise."""
+    folder = capture.with_name(f"{capture.name}_landmarks{sigma_px}")
+    if (folder / "transforms.json").is_file():
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    for entry in capture.iterdir():
+        if entry.name != "transforms.json" and not (folder / entry.name).exists():
+            os.symlink(entry.resolve(), folder / entry.name)
+    record = json.loads((capture / "transforms.json").read_text())
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 77]))
+    for frame in record["frames"]:
+        points = np.asarray(frame["sunstage"]["landmarks"], np.float64)
+        frame["sunstage"]["landmarks"] = (
+            (points + sigma_px * rng.standard_normal(points.shape)).round(3).tolist()
+        )
+    from sunstage.io import write_json
+
+    write_json(folder / "transforms.json", record)
+    return folder
+
+
+def _perturbed_fit(argv: list[str]) -> int:
+    """``python -m bench.stability DEGREES SEED fit ARGS...``: ``sunstage fit`` from a bad start.
+
+    The coarse stage's PnP start is rotated, frame by frame, by ``DEGREES`` about a random
+    axis; the fit itself is unchanged."""
+    import jax.numpy as jnp
+
+    from sunstage import cli, coarse
+    from sunstage.params import rotation_matrix
+
+    degrees, seed, *rest = argv
+    pnp_start = coarse.initial_params
+
+    def bad_start(model, observations, config):
+        params = pnp_start(model, observations, config)
+        count = params.frames.rotation.shape[0]
+        rng = np.random.default_rng(int(seed))
+        axes = rng.standard_normal((count, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        import cv2
+
+        rotations = []
+        starts = np.asarray(params.frames.rotation, np.float64)
+        for axis, rotation in zip(axes, starts, strict=True):
+            turn = cv2.Rodrigues(np.radians(float(degrees)) * axis)[0]
+            start = np.asarray(rotation_matrix(jnp.asarray(rotation)), np.float64)
+            rotations.append(cv2.Rodrigues(turn @ start)[0][:, 0])
+        frames = params.frames.__class__(
+            rotation=jnp.asarray(np.array(rotations), jnp.float32),
+            translation=params.frames.translation,
+            expression=params.frames.expression,
+        )
+        return params.__class__(face=params.face, frames=frames)
+
+    coarse.initial_params = bad_start
+    return cli.main(rest)
+
+
+def run(quick: bool, out_dir: pathlib.Path) -> dict:
+    """Return the measurements and write them to ``out_dir/stability.json``."""
+    from bench.speed_accuracy import _fit
+    from sunstage.io import write_json
+
+    out_dir = pathlib.Path(out_dir)
+    work = out_dir / ("stability_runs_quick" if quick else "stability_runs")
+    size, frames = (QUICK["size"], QUICK["frames"]) if quick else (SIZE, FRAMES)
+    rows = []
+    for condition, levels in LEVELS.items():
+        picked = [levels[i] for i in QUICK_LEVELS[condition]] if quick else levels
+        for label, overrides, perturbation in picked:
+            nominal = not overrides and not perturbation
+            seeds = ((QUICK["nominal_seeds"] if nominal else QUICK["seeds"]) if quick
+                     else (NOMINAL_SEEDS if nominal else SEEDS))  # fmt: skip
+            for seed in seeds:
+                rows.append(_one(work, condition, label, overrides, perturbation, seed,
+                                 size, frames, nominal, _fit))  # fmt: skip
+    summary = _summary(rows)
+    result = {
+        "benchmark": "stability",
+        "quick": quick,
+        "config": CONFIG,
+        "capture": {"preset": "standard", "size": size, "frames": frames},
+        "success": {"sun_error_max_deg": SUN_ERROR_MAX_DEG, "relight_psnr_min": RELIGHT_PSNR_MIN},
+        "summary": summary,
+        "runs": rows,
+    }
+    write_json(out_dir / "stability.json", result)
+    _chart(result, out_dir / "stability.png")
+    return result
+
+
+def _one(work, condition, label, overrides, perturbation, seed, size, frames, nominal, fit):
+    from sunstage.evaluate import evaluate
+
+    # A nominal run is the same capture in every condition: fitted once.
+    capture = _capture(work, overrides, seed, size, frames)
+    name = capture.name
+    if "landmark_noise_px" in perturbation:
+        capture = _noisy_landmarks(capture, perturbation["landmark_noise_px"], seed)
+        name = capture.name
+    fit_dir = work / "fits" / name
+    launcher = ("sunstage.cli",)
+    if "initial_rotation_deg" in perturbation:
+        degrees = perturbation["initial_rotation_deg"]
+        fit_dir = work / "fits" / f"{name}_start{degrees}"
+        launcher = ("bench.stability", str(degrees), str(seed))
+    if not (fit_dir / "run.json").is_file():  # a fit that did not finish starts over
+        shutil.rmtree(fit_dir, ignore_errors=True)
+    wall, _ = fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher)
+    scored = fit_dir / "evaluation" / "metrics.json"
+    if scored.is_file():  # the nominal fit, met again in the next condition
+        metrics = json.loads(scored.read_text())
+    else:
+        metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
+    diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]
+    flags = diagnostics["flags"]
+    relight = metrics["relight"]["psnr_aligned"]
+    ok = metrics["sun_error_deg"] <= SUN_ERROR_MAX_DEG and relight >= RELIGHT_PSNR_MIN
+    return {
+        "condition": condition,
+        "level": label,
+        "nominal": nominal,
+        "seed": seed,
+        "capture": name,
+        "wall_s": round(wall, 1),
+        "sun_error_deg": metrics["sun_error_deg"],
+        "sun_direction_std_deg": diagnostics["sun_direction_std_deg"],
+        "relight_psnr_aligned": relight,
+        "relight_groups": {
+            g: metrics["groups"][g]["psnr_aligned"]
+            for g in ("olat", "sun", "hdri")
+            if g in metrics["groups"]
+        },
+        "flags": flags,
+        "success": bool(ok),
+        "flagged": bool(flags),
+    }
+
+
+def _rates(rows: list[dict]) -> dict:
+    failures = [r for r in rows if not r["success"]]
+    successes = [r for r in rows if r["success"]]
+    return {
+        "runs": len(rows),
+        "success_rate": round(len(successes) / len(rows), 3) if rows else None,
+        "failures": len(failures),
+        "flag_recall": round(sum(r["flagged"] for r in failures) / len(failures), 3)
+        if failures
+        else None,
+        "false_flag_rate": round(sum(r["flagged"] for r in successes) / len(successes), 3)
+        if successes
+        else None,
+    }
+
+
+def _summary(rows: list[dict]) -> dict:
+    # The nominal capture appears in every condition; count each (capture, seed) once.
+    unique = {(r["capture"], r["seed"], r["level"] if not r["nominal"] else ""): r for r in rows}
+    nominal = [r for r in unique.values() if r["nominal"]]
+    perturbed = [r for r in unique.values() if not r["nominal"]]
+    levels: dict = {}
+    for r in rows:
+        levels.setdefault(r["condition"], {}).setdefault(r["level"], []).append(r)
+    return {
+        "nominal": _rates(nominal),
+        "nominal_flagged_rate": round(sum(r["flagged"] for r in nominal) / len(nominal), 3)
+        if nominal
+        else None,
+        "perturbed": _rates(perturbed),
+        "all": _rates(list(unique.values())),
+        "by_condition": {
+            c: {lvl: _rates(rs) for lvl, rs in by.items()} for c, by in levels.items()
+        },
+    }
+
+
+def _chart(result: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sunstage.io import write_bytes_from_figure
+
+    by = result["summary"]["by_condition"]
+    labels, success, recall = [], [], []
+    for condition, levels in by.items():
+        for level, rates in levels.items():
+            labels.append(f"{condition}\n{level}")
+            success.append(rates["success_rate"])
+            recall.append(np.nan if rates["flag_recall"] is None else rates["flag_recall"])
+    x = np.arange(len(labels))
+    figure, axis = plt.subplots(figsize=(max(8, 0.55 * len(labels)), 4.5), dpi=120)
+    axis.bar(x - 0.2, success, 0.4, label="success rate (sun ≤ 5°, relight ≥ 26 dB)")
+    axis.bar(x + 0.2, recall, 0.4, label="flag recall (failures flagged; empty: no failure)")
+    axis.set_xticks(x, labels, rotation=90, fontsize=7)
+    axis.set_ylim(0, 1.05)
+    axis.grid(axis="y", alpha=0.3)
+    axis.legend(fontsize=8, loc="lower left")
+    capture = result["capture"]
+    axis.set_title(
+        f"stability: config {result['config']}, {capture['frames']} frames at "
+        f"{capture['size']}², seeds per level as in stability.json"
+    )
+    figure.tight_layout()
+    write_bytes_from_figure(path, figure)
+    plt.close(figure)
+
+
+if __name__ == "__main__":
+    sys.exit(_perturbed_fit(sys.argv[1:]))

@@ -1,0 +1,62 @@
+"""The benchmarks' summaries: stability rates, the ablation table, the report page."""
+
+from bench import ablations, report, stability
+
+
+def _run(condition, level, seed, success, flags, nominal=False, capture="c"):
+    return {"condition": condition, "level": level, "seed": seed, "nominal": nominal,
+            "capture": capture, "success": success, "flagged": bool(flags),
+            "flags": flags}  # fmt: skip
+
+
+def test_stability_rates_count_the_shared_nominal_fit_once():
+    rows = [
+        # The same nominal fit met in two conditions.
+        _run("rotation", "360 (nominal)", 0, True, [], nominal=True),
+        _run("frames", "48 (nominal)", 0, True, [], nominal=True),
+        _run("rotation", "360 (nominal)", 1, True, ["NOT_CONVERGED"], nominal=True),
+        _run("frames", "48 (nominal)", 1, True, ["NOT_CONVERGED"], nominal=True),
+        _run("rotation", "45", 0, False, ["LOW_COVERAGE"], capture="r45"),
+        _run("rotation", "45", 1, False, [], capture="r45"),
+        _run("frames", "8", 0, True, [], capture="f8"),
+    ]
+    summary = stability._summary(rows)
+    assert summary["nominal"]["runs"] == 2
+    assert summary["nominal_flagged_rate"] == 0.5
+    assert summary["perturbed"] == {
+        "runs": 3, "success_rate": 0.333, "failures": 2, "flag_recall": 0.5,
+        "false_flag_rate": 0.0,
+    }  # fmt: skip
+    assert summary["by_condition"]["rotation"]["45"]["flag_recall"] == 0.5
+    assert summary["by_condition"]["frames"]["8"]["flag_recall"] is None  # no failure
+
+
+def _ablation_row(relight, view):
+    return {"relight_psnr_aligned": relight, "relight_ssim_aligned": 0.8,
+            "view_psnr_aligned": view, "view_ssim_aligned": 0.7,
+            "sun_error_deg": 1.0, "wall_s": 10.0}  # fmt: skip
+
+
+def test_the_ablation_table_says_which_columns_the_full_model_wins():
+    configs = {name: None for name in ablations.ABLATIONS}
+    configs["default"] = _ablation_row(26.0, 20.0)
+    configs["ablation_wo_displacement"] = _ablation_row(25.0, 21.0)
+    result = {"capture": {"frames": 8, "size": 64}, "configs": configs}
+    result["full_model_wins"] = ablations.wins(configs)
+    assert result["full_model_wins"] == {
+        "relight_psnr_aligned": True, "relight_ssim_aligned": True,
+        "view_psnr_aligned": False, "view_ssim_aligned": True,
+    }  # fmt: skip
+    text = ablations.table(result)
+    assert "| w/o displacement | 25.00 | **0.8000** | **21.00** |" in text
+    assert text.count("no counterpart") == len(ablations.ABLATIONS) - 1
+    assert text.strip().splitlines()[-1].startswith("| full model wins | yes | yes | no | yes")
+
+
+def test_the_report_names_what_has_not_run(tmp_path):
+    (tmp_path / "bench_times.json").write_text('{"model": 5.0}')
+    (tmp_path / "model.json").write_text('{"quick": false, "cached_load_s": 0.01}')
+    page = report.write_report(tmp_path).read_text()
+    assert "| `cached_load_s` | 0.01 |" in page
+    assert "*Not run yet:* `python -m bench.run --only stability`" in page
+    assert "| total | 5 |" in page
