@@ -1,11 +1,11 @@
 """Stability where such methods fail: sweeps of the capture conditions, several seeds each.
 
 Each condition changes one thing about a nominal capture (the ``standard`` preset at
-``SIZE``² with ``FRAMES`` frames; quick: fewer frames at 96², fewer levels and seeds):
+``SIZE``² with ``FRAMES`` frames and a reduced set of test frames, ``TEST_FRAMES``):
 
 - sun-to-sky ratio, down to the ``overcast`` preset's sky;
-- the sun's colour temperature, 2500-10000 K (the sky keeps its own);
-- rotation coverage, 360/180/90/45 degrees;
+- the sun's colour temperature, 2500 and 10000 K (the sky keeps its own);
+- rotation coverage, 360/90/45 degrees;
 - frame count;
 - image noise (the generator's sensor noise, as a multiple of the nominal);
 - landmark noise, Gaussian, in pixels, added to the capture's landmarks;
@@ -14,13 +14,17 @@ Each condition changes one thing about a nominal capture (the ``standard`` prese
 
 Every capture is rendered by Mitsuba with its own seed (subject, noise, jitter), fitted by
 ``sunstage fit --config CONFIG`` in its own process and scored by ``sunstage evaluate``.
-Success is the issue's: sun direction error <= 5 degrees and relighting PSNR (aligned,
-OLAT and new-sun test frames) >= 26 dB. A fit that fails should say so: a failure counts as
-flagged when ``diagnostics.flags`` is not empty. Reported per condition: success rate, flag
-recall (flagged failures / failures) and false flags (flagged successes / successes).
+Success is the issue's: sun direction error <= 5 degrees and relighting PSNR (aligned, the
+mean over all relight test frames: OLAT, new suns, HDRIs) >= 26 dB. A fit that fails
+should say so: a failure counts as flagged when ``diagnostics.flags`` is not empty.
+Reported per condition: success rate, flag recall (flagged failures / failures) and false
+flags (flagged successes / successes).
 
-Resumable: captures and finished fits are kept under ``stability_runs/``. Writes
-``stability.json`` and ``stability.png``.
+``NOMINAL_SEEDS`` seeds of the nominal capture and ``SEEDS`` of every other level: each
+``default`` fit takes about five minutes here, so the full sweep takes about two hours
+alone. Quick: a smoke test (16 frames at 96², the nominal capture, overcast and a 45° turn,
+one seed each). Resumable: captures and finished fits are kept under ``stability_runs/``.
+Writes ``stability.json`` and ``stability.png``.
 """
 
 from __future__ import annotations
@@ -73,11 +77,10 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
         ("20°", {}, dict(initial_rotation_deg=20.0)),
     ],
 }
-# Quick: the harshest level of each condition, one seed; two nominal seeds.
-QUICK_LEVELS = {condition: (len(levels) - 1,) for condition, levels in LEVELS.items()}
-QUICK_LEVELS["sun_kelvin"] = (0,)
 NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
-QUICK = dict(size=96, frames=16, nominal_seeds=(0, 1), seeds=(0,))
+# Quick (a smoke test of the sweep, minutes): the nominal capture, overcast and a 45° turn.
+QUICK_LEVELS = {"sun_to_sky": (0, 2), "rotation": (2,)}
+QUICK = dict(size=96, frames=16, nominal_seeds=(0,), seeds=(0,))
 # Test frames: OLAT, new suns and HDRIs (what the relighting PSNR averages); no views.
 TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
 
@@ -163,7 +166,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     size, frames = (QUICK["size"], QUICK["frames"]) if quick else (SIZE, FRAMES)
     rows = []
     for condition, levels in LEVELS.items():
-        picked = [levels[i] for i in QUICK_LEVELS[condition]] if quick else levels
+        picked = [levels[i] for i in QUICK_LEVELS.get(condition, ())] if quick else levels
         for label, overrides, perturbation in picked:
             nominal = not overrides and not perturbation
             seeds = ((QUICK["nominal_seeds"] if nominal else QUICK["seeds"]) if quick
