@@ -88,7 +88,7 @@ TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
 def _capture(work: pathlib.Path, overrides: dict, seed: int, size: int, frames: int):
     from sunstage.synth.generate import config_for, synthesize
 
-    values = dict(frames=frames, size=size, seed=seed, **TEST_FRAMES, **overrides)
+    values = {"frames": frames, "size": size, "seed": seed, **TEST_FRAMES, **overrides}
     key = "_".join(f"{k}={v}" for k, v in sorted(values.items()) if k not in TEST_FRAMES)
     folder = work / "captures" / key
     if not (folder / "transforms.json").is_file():
