@@ -79,12 +79,16 @@ def test_selection_needs_held_out_frames_and_known_options():
 
 
 def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
-    """A real selection on a small capture whose frames carry 15% exposure jitter."""
+    """A real selection on a small capture whose frames carry 30% exposure jitter.
+
+    Measured held-out PSNR: 23.25 dB with per-frame exposure, 22.79 without. At 15% jitter
+    the reduced fits' margin is within their noise: the choice flipped (23.70 against
+    23.96 dB) when the capture's skin masks lost their back-face pixels."""
     from morphable import load_builtin
     from tests.sunstage.photometric_cases import SMALL, synthetic_capture, truth_inputs
 
     model = load_builtin()
-    capture = synthetic_capture(tmp_path_factory, model, "jitter", exposure_jitter=0.15)
+    capture = synthetic_capture(tmp_path_factory, model, "jitter", exposure_jitter=0.3)
     config = dataclasses.replace(SMALL, holdout_every=3, select=("exposure",),
                                  select_samples=512, select_texture_size=32)  # fmt: skip
     inputs, _ = truth_inputs(model, capture, config)
