@@ -152,7 +152,9 @@ def table(result: dict) -> str:
         f"{g}_{k}": max(r[f"{g}_{k}"] for r in rows.values() if r is not None)
         for g, k, _ in COLUMNS
     }
-    for name, row in rows.items():
+    # In the paper's order (a result read back from JSON has its keys sorted).
+    for name in ("default", *ABLATIONS):
+        row = rows[name]
         label = "full model (`default`)" if name == "default" else ABLATIONS[name]
         if row is not None and row.get("same_as_default"):
             label += " (= the full model: selection chose it)"

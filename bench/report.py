@@ -88,8 +88,14 @@ def _stability(result: dict) -> list[str]:
         "| condition | level | runs | success | flag recall | false flags |",
         "|---|---|---|---|---|---|",
     ]
-    for condition, levels in summary["by_condition"].items():
-        for level, rates in levels.items():
+    from bench.stability import LEVELS
+
+    by_condition = summary["by_condition"]
+    for condition in sorted(by_condition, key=list(LEVELS).index):
+        # Levels in the sweep's order (a result read back from JSON has its keys sorted).
+        order = [label for label, *_ in LEVELS[condition]]
+        for level in sorted(by_condition[condition], key=order.index):
+            rates = by_condition[condition][level]
             lines.append(
                 f"| {condition} | {level} | {rates['runs']} | {_number(rates['success_rate'])} | "
                 f"{_number(rates['flag_recall'])} | {_number(rates['false_flag_rate'])} |"
