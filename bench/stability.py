@@ -123,6 +123,8 @@ def _perturbed_fit(argv: list[str]) -> int:
 
     The coarse stage's PnP start is rotated, frame by frame, by ``DEGREES`` about a random
     axis; the fit itself is unchanged."""
+    import cv2
+    import equinox as eqx
     import jax.numpy as jnp
 
     from sunstage import cli, coarse
@@ -133,24 +135,20 @@ def _perturbed_fit(argv: list[str]) -> int:
 
     def bad_start(model, observations, config):
         params = pnp_start(model, observations, config)
-        count = params.frames.rotation.shape[0]
-        rng = np.random.default_rng(int(seed))
-        axes = rng.standard_normal((count, 3))
-        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-        import cv2
-
-        rotations = []
         starts = np.asarray(params.frames.rotation, np.float64)
-        for axis, rotation in zip(axes, starts, strict=True):
-            turn = cv2.Rodrigues(np.radians(float(degrees)) * axis)[0]
-            start = np.asarray(rotation_matrix(jnp.asarray(rotation)), np.float64)
-            rotations.append(cv2.Rodrigues(turn @ start)[0][:, 0])
-        frames = params.frames.__class__(
-            rotation=jnp.asarray(np.array(rotations), jnp.float32),
-            translation=params.frames.translation,
-            expression=params.frames.expression,
+        rng = np.random.default_rng(int(seed))
+        axes = rng.standard_normal(starts.shape)
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        turned = [
+            cv2.Rodrigues(
+                cv2.Rodrigues(np.radians(float(degrees)) * axis)[0]
+                @ np.asarray(rotation_matrix(jnp.asarray(start)), np.float64)
+            )[0][:, 0]
+            for axis, start in zip(axes, starts, strict=True)
+        ]
+        return eqx.tree_at(
+            lambda p: p.frames.rotation, params, jnp.asarray(np.array(turned), jnp.float32)
         )
-        return params.__class__(face=params.face, frames=frames)
 
     coarse.initial_params = bad_start
     return cli.main(rest)

@@ -224,7 +224,7 @@ def test_skin_pixels_see_the_front_of_the_surface():
     from renderer.camera import pinhole_from_c2w_gl
     from sunstage.synth.generate import _look_at
     from sunstage.synth.jax_render import JaxHead, _ray_directions
-    from sunstage.synth.mitsuba_render import MitsubaHead, _mi
+    from sunstage.synth.mitsuba_render import MitsubaHead, _fill, _mi
     from sunstage.synth.subject import make_subject
 
     size = 160
@@ -240,9 +240,7 @@ def test_skin_pixels_see_the_front_of_the_surface():
     head = MitsubaHead(model, subject, width=size, height=size)
     scene = head.scene("none", {}, max_depth=1, show_background=False)
     params = mi.traverse(scene)
-    params["head.vertex_positions"] = type(params["head.vertex_positions"])(
-        np.ascontiguousarray(verts[head.vertex_of], np.float32).ravel()
-    )
+    _fill(params, "head.vertex_positions", np.asarray(verts, np.float32)[head.vertex_of])
     params.update()
     directions = np.asarray(_ray_directions(camera)).reshape(-1, 3)
     origin = c2w[:3, 3]
