@@ -60,8 +60,12 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
     from sunstage.scene_io import load_scene, save_scene
     from sunstage.truth_fit import write_truth_fit
 
+    # The shapes of the non-finite-step test's fit (same module), so that the two share the
+    # compilations the lobe does not change.
     config = dataclasses.replace(SMALL, specular_model="beckmann", texture_levels=1,
-                                 alternations=2, displacement_steps=0)  # fmt: skip
+                                 samples_per_frame=512, texture_size=32, sun_candidates=48,
+                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
+                                 displacement_steps=0)  # fmt: skip
     inputs, _ = truth_inputs(model, sunny, config)
     fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
     assert fit.reflectance.specular_model == "beckmann"
