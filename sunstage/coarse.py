@@ -35,6 +35,7 @@ phone's tracking.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import time
@@ -948,22 +949,30 @@ def coarse_fit(
                 progress(f"resuming from {checkpoint} (pass {first_pass + 1})", None, None)
     converged = mask_converged = True
     steps, cost = 0, math.nan
+    # The landmark noise the silhouette passes weigh the landmarks by: the configured one,
+    # or the noise the landmark pass's residuals show where that is larger (kept in the
+    # checkpoint, so that a resumed fit weighs them as the interrupted one did).
+    noise_px = saved.noise_px if saved is not None and first_pass > 0 else None
     for index in range(first_pass, len(passes)):
         resolution = passes[index]
         silhouettes = None
         name = "landmarks"
+        pass_config = config
         if resolution is not None:
             silhouettes = mask_observations(model, masks, observations.cameras, resolution)
             name = f"silhouette at {resolution} px"
+            if noise_px is None:
+                noise_px = landmark_noise_px(model, params, observations, config)
+            pass_config = with_landmark_noise(config, noise_px)
 
-        def on_step(step, cost, fitted, index=index, name=name):
+        def on_step(step, cost, fitted, index=index, name=name, noise_px=noise_px):
             if saved is not None:
-                saved.save(index, fitted)
+                saved.save(index, fitted, noise_px)
             if progress is not None:
                 progress(name, step, cost)
 
         params, done, more, cost = _joint_lm(
-            params, mask, model, observations, config, scale_centre, masks=silhouettes,
+            params, mask, model, observations, pass_config, scale_centre, masks=silhouettes,
             max_steps=None if resolution is None else config.mask_steps, on_step=on_step,
         )  # fmt: skip
         steps += more
@@ -977,7 +986,39 @@ def coarse_fit(
         result = f"the finest silhouette pass ended at coarse.mask_steps = {config.mask_steps}"
     else:
         result = "successful"
-    return _finish(model, params, observations, masks, config, start, steps, cost, result)
+    noisy = noise_px is not None and noise_px > config.landmark_sigma_px
+    fit = _finish(model, params, observations, masks, with_landmark_noise(config, noise_px or 0.0),
+                  start, steps, cost, result)  # fmt: skip
+    if noisy:
+        note = (f"the landmarks are noisier than coarse.landmark_sigma_px = "
+                f"{config.landmark_sigma_px:g} px: {noise_px:.2f} px per coordinate after the "
+                "landmark pass, so the silhouette passes weighed them for that noise")  # fmt: skip
+        fit = dataclasses.replace(fit, warnings=(*fit.warnings, note))
+    return fit
+
+
+def landmark_noise_px(model, params: CoarseParams, observations, config: CoarseConfig) -> float:
+    """Return the landmark noise per image coordinate, in pixels, that the residuals of
+    ``params`` show: the median residual length over every fitted landmark of every valid
+    frame, over the median of a 2D Gaussian's length (1.1774 sigma). Robust to a minority of
+    wild points; a little low, since the fit absorbs part of the noise."""
+    predicted = eqx.filter_jit(project_landmarks)(model, params, observations.cameras)
+    used = fitted_landmarks(config)
+    lengths = np.linalg.norm(
+        np.asarray(predicted)[:, used] - np.asarray(observations.landmarks)[:, used], axis=-1
+    )
+    lengths = lengths[np.asarray(observations.valid)]
+    return float(np.median(lengths)) / math.sqrt(2.0 * math.log(2.0)) if lengths.size else 0.0
+
+
+def with_landmark_noise(config: CoarseConfig, noise_px: float) -> CoarseConfig:
+    """Return ``config`` with the landmarks weighed for ``noise_px`` where that is more than
+    ``landmark_sigma_px`` (the robust threshold scaled alike, so it stays as many sigmas)."""
+    if noise_px <= config.landmark_sigma_px:
+        return config
+    ratio = noise_px / config.landmark_sigma_px
+    return dataclasses.replace(config, landmark_sigma_px=noise_px,
+                               robust_threshold_px=config.robust_threshold_px * ratio)  # fmt: skip
 
 
 def _finish(model, params, observations, masks, config, start, steps, cost, result):
@@ -1055,10 +1096,12 @@ class _Checkpoint:
     def __init__(self, path: Path, fingerprint: str):
         self.path = Path(path)
         self.fingerprint = fingerprint
+        self.noise_px: float | None = None  # set by load()
 
-    def save(self, pass_index: int, params: CoarseParams) -> None:
+    def save(self, pass_index: int, params: CoarseParams, noise_px: float | None) -> None:
         arrays = named_arrays(params)
         arrays["pass_index"] = np.asarray(pass_index)
+        arrays["noise_px"] = np.asarray(np.nan if noise_px is None else noise_px)
         arrays["fingerprint"] = np.asarray(self.fingerprint)
         write_npz(self.path, arrays)
 
@@ -1072,8 +1115,10 @@ class _Checkpoint:
                     return None
                 leaves = [jnp.asarray(data[name]) for name in leaf_names(like)]
                 pass_index = int(data["pass_index"])
+                noise_px = float(data["noise_px"])
         except (OSError, KeyError, ValueError):
             return None  # unreadable or from another version: start over
+        self.noise_px = None if math.isnan(noise_px) else noise_px
         structure = jax.tree_util.tree_structure(like)
         return pass_index, jax.tree_util.tree_unflatten(structure, leaves)
 

@@ -73,6 +73,9 @@ class CoarseConfig:
         "frames.translation",
         "frames.expression",
     )
+    # The landmarks' noise per coordinate: the landmark pass weighs them by it, and the
+    # silhouette passes by the larger of it and the noise the landmark pass's residuals
+    # show (a noisy detector then yields to the masks; the warnings say so).
     landmark_sigma_px: float = 1.5
     robust_threshold_px: float = 4.0
     robust_loss: Literal["cauchy", "pseudo_huber"] = "cauchy"

@@ -10,9 +10,11 @@ from sunstage.coarse import (
     LandmarkObservations,
     _pseudo_huber,
     coarse_fit,
+    landmark_noise_px,
     project_landmarks,
     stack_cameras,
     with_focal,
+    with_landmark_noise,
 )
 from sunstage.config import CoarseConfig, SolverConfig
 from sunstage.params import CameraParams, CoarseParams, FaceParams, FrameParams, rotation_matrix
@@ -307,3 +309,24 @@ def test_outlier_landmarks_do_not_drag_the_fit(model):
     plain_error = _rotation_error_deg(plain.params.frames.rotation, truth.frames.rotation)
     assert np.median(robust_error) < 1.5
     assert np.median(robust_error) < 0.6 * np.median(plain_error)
+
+
+def test_the_landmark_noise_is_measured_from_the_landmark_pass(model):
+    """4 px of detector noise, a quarter of the points also 25 px off in one frame: the
+    estimate is near 4 px (a little low: the fit absorbs part of the noise), and only a
+    noise above the configured one reweighs the landmarks."""
+    rng = np.random.default_rng(5)
+    truth, cameras = _rig(model, 6, rng)
+    landmarks = np.array(project_landmarks(model, truth, cameras))
+    landmarks += rng.normal(0, 4.0, landmarks.shape)
+    landmarks[1, 17::4] += 25.0
+    observations = LandmarkObservations(
+        jnp.asarray(landmarks, jnp.float32), jnp.ones(6, bool), cameras, jnp.arange(6)
+    )
+    config = CoarseConfig()
+    fit = coarse_fit(model, observations, config)
+    estimate = landmark_noise_px(model, fit.params, observations, config)
+    assert 3.0 < estimate < 4.4, estimate
+    assert with_landmark_noise(config, 1.0) is config
+    noisy = with_landmark_noise(config, 6.0)
+    assert noisy.landmark_sigma_px == 6.0 and noisy.robust_threshold_px == pytest.approx(16.0)
