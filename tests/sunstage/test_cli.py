@@ -49,6 +49,8 @@ def test_demo_writes_renders_a_coarse_and_a_photometric_fit_and_a_report(tmp_pat
     tmp_path = out
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["fit"] == "fit/fit.json" and (tmp_path / "fit" / "fit.json").is_file()
+    timings = json.loads((tmp_path / "fit" / "fit.json").read_text())["timings"]
+    assert timings["coarse"] > 0 and timings["total"] >= timings["coarse"]
     photometric = status["photometric_fit"]
     assert set(photometric["flags"]) <= {
         "OVERCAST",

@@ -106,8 +106,15 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     )
 
 
-def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, tmp_path):
-    """``sunstage fit`` killed (SIGKILL) during the photometric stage, then run again."""
+def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, model, tmp_path):
+    """``sunstage fit`` killed (SIGKILL) during the photometric stage, then run again.
+
+    The coarse stage is the capture's true one, which the command reuses: this is a test of
+    the photometric stage's resuming (the demo's test runs both stages)."""
+    import shutil
+
+    from sunstage.truth_fit import write_truth_fit
+
     config_file = tmp_path / "small.toml"
     # Smaller still than SMALL: this checks resuming and the outputs, not accuracy (two
     # texture levels, so that there is a level boundary to be killed after).
@@ -122,12 +129,11 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, t
         sun_levels=1,
         displacement_steps=4,
     )
-    from sunstage.config import CoarseConfig, FitConfig, to_toml
+    from sunstage.config import FitConfig, to_toml
 
-    config_file.write_text(
-        to_toml(FitConfig(coarse=CoarseConfig(mask_steps=2), photometric=config))
-    )
+    config_file.write_text(to_toml(FitConfig(photometric=config)))
     out = tmp_path / "fit"
+    shutil.copytree(write_truth_fit(sunny, tmp_path / "truth", model) / "coarse", out / "coarse")
     command = [
         sys.executable,
         "-m",
@@ -163,7 +169,7 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, t
     assert len(record["lighting"]["sun_direction"]) == 3 and len(record["lighting"]["sun_rgb"]) == 3
     assert set(record["diagnostics"]["flags"]) <= set(photometric.FLAGS)
     assert record["diagnostics"]["sun_direction_std_deg"] >= 0
-    assert record["timings"]["total"] > 0 and "coarse" in record["timings"]
+    assert record["timings"]["total"] > 0
     for name in ("albedo", "specular", "shininess", "displacement", "normal"):
         assert (out / "maps" / f"{name}.exr").is_file() and (out / "maps" / f"{name}.png").is_file()
     mesh = trimesh.load(out / "mesh" / "head.obj", process=False)
