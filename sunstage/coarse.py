@@ -986,10 +986,9 @@ def coarse_fit(
         result = f"the finest silhouette pass ended at coarse.mask_steps = {config.mask_steps}"
     else:
         result = "successful"
-    noisy = noise_px is not None and noise_px > config.landmark_sigma_px
-    fit = _finish(model, params, observations, masks, with_landmark_noise(config, noise_px or 0.0),
-                  start, steps, cost, result)  # fmt: skip
-    if noisy:
+    weighed = config if noise_px is None else with_landmark_noise(config, noise_px)
+    fit = _finish(model, params, observations, masks, weighed, start, steps, cost, result)
+    if weighed is not config:
         note = (f"the landmarks are noisier than coarse.landmark_sigma_px = "
                 f"{config.landmark_sigma_px:g} px: {noise_px:.2f} px per coordinate after the "
                 "landmark pass, so the silhouette passes weighed them for that noise")  # fmt: skip
@@ -1002,13 +1001,16 @@ def landmark_noise_px(model, params: CoarseParams, observations, config: CoarseC
     ``params`` show: the median residual length over every fitted landmark of every valid
     frame, over the median of a 2D Gaussian's length (1.1774 sigma). Robust to a minority of
     wild points; a little low, since the fit absorbs part of the noise."""
-    predicted = eqx.filter_jit(project_landmarks)(model, params, observations.cameras)
-    used = fitted_landmarks(config)
-    lengths = np.linalg.norm(
-        np.asarray(predicted)[:, used] - np.asarray(observations.landmarks)[:, used], axis=-1
-    )
+    lengths = np.asarray(_residual_lengths(model, params, observations, config))
     lengths = lengths[np.asarray(observations.valid)]
     return float(np.median(lengths)) / math.sqrt(2.0 * math.log(2.0)) if lengths.size else 0.0
+
+
+def _residual_lengths(model, params, observations, config) -> Float[Array, "N L"]:
+    """Return the pixel distance of every fitted landmark from its observation."""
+    predicted = eqx.filter_jit(project_landmarks)(model, params, observations.cameras)
+    used = fitted_landmarks(config)
+    return jnp.linalg.norm(predicted[:, used] - observations.landmarks[:, used], axis=-1)
 
 
 def with_landmark_noise(config: CoarseConfig, noise_px: float) -> CoarseConfig:
@@ -1025,10 +1027,8 @@ def _finish(model, params, observations, masks, config, start, steps, cost, resu
     """Return the ``CoarseFit`` record: per-frame landmark RMSE and mask IoU, warnings."""
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(params)):
         raise SunstageError("the coarse fit diverged (NaN parameters); check the landmarks")
-    predicted = eqx.filter_jit(project_landmarks)(model, params, observations.cameras)
-    used = fitted_landmarks(config)
-    squared = jnp.sum((predicted[:, used] - observations.landmarks[:, used]) ** 2, axis=-1)
-    rmse = jnp.where(observations.valid, jnp.sqrt(jnp.mean(squared, axis=-1)), jnp.nan)
+    lengths = _residual_lengths(model, params, observations, config)
+    rmse = jnp.where(observations.valid, jnp.sqrt(jnp.mean(lengths**2, axis=-1)), jnp.nan)
     ious = np.full(observations.valid.shape[0], np.nan)
     if masks is not None:
         ious = mask_iou(predicted_skin(model, params, observations.cameras), masks)

@@ -273,7 +273,7 @@ class FitRenderer:
         self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
         self._budget = 0
         self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution
-        self._measured_lights: set[tuple[int, bytes]] = set()
+        self._measured_lights: set[tuple[int, int]] = set()  # (resolution, light count)
 
     def shadow_resolution_for(self, camera) -> int:
         """Return the shadow-map side for a view: the renderer's, or by default 256 up to
@@ -307,10 +307,11 @@ class FitRenderer:
 
     def _call(self, function, camera, verts, directions, *args, resolution: int):
         """Run a jitted render with the budgets so far; only when it reports an overflow
-        (a view or light that needs more tile slots) are the needs measured and it reruns."""
-        # A light set not seen before is measured first: its shadow maps may need more tile
-        # slots than the budget so far, and an overflowing call costs a wasted compilation.
-        lights = (resolution, np.asarray(directions).tobytes())
+        (a view or light that needs more tile slots) are the needs measured and it reruns.
+
+        A light count not rendered before is measured first: its call compiles anyway, and
+        if it overflowed, that compilation would be thrown away."""
+        lights = (resolution, int(directions.shape[0]))
         budgets = self._known(resolution)
         if budgets is None or lights not in self._measured_lights:
             budgets = self._budgets(camera, verts, directions, resolution)
@@ -352,14 +353,12 @@ class FitRenderer:
         verts = jnp.asarray(verts, jnp.float32)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         resolution = self.shadow_resolution_for(camera)
-        chunks = []
+        self._budgets(camera, verts, jnp.asarray(directions), resolution)  # all the lights
+        self._measured_lights.add((resolution, chunk))
         for start in range(0, directions.shape[0], chunk):
             block = directions[start : start + chunk]
-            padded = np.concatenate([block, np.repeat(block[-1:], chunk - block.shape[0], 0)])
-            chunks.append((start, block.shape[0], padded))
-            self._measured_lights.add((resolution, padded.tobytes()))
-        self._budgets(camera, verts, jnp.asarray(directions), resolution)  # all the lights
-        for start, count, padded in chunks:
+            count = block.shape[0]
+            padded = np.concatenate([block, np.repeat(block[-1:], chunk - count, 0)])
             images, _, _ = self._call(
                 _OLAT, camera, verts, jnp.asarray(padded), resolution=resolution
             )
