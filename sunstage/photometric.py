@@ -326,7 +326,11 @@ def _box3(x):
 
 def _neighbourhood_mean(image):
     """Return each texel's 3x3 neighbourhood mean (fewer neighbours at the borders)."""
-    count = _box3(jnp.ones(image.shape[:2], image.dtype))
+    # The neighbour counts are made here, not as the box sum of ones: XLA folds that
+    # constant at every compilation, over a second at 256².
+    per_axis = [np.minimum(np.arange(n), 1) + np.minimum(np.arange(n)[::-1], 1) + 1
+                for n in image.shape[:2]]  # fmt: skip
+    count = jnp.asarray(np.outer(*per_axis), image.dtype)
     return _box3(image) / count[..., None]
 
 

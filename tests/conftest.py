@@ -1,11 +1,40 @@
 """Keep JAX strict in every test: no silent rank promotion, float32 by default."""
 
+import os
+import shutil
+import tempfile
+
 import jax
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_enable_x64", False)
 
+
+# Compilation is most of the suite's time, and many modules compile the same programs
+# (the same fit steps and renders at the same small shapes): a persistent cache turns a
+# module's repeat compilation into a file read. A cache entry is found by the program's
+# text, so a hit returns exactly what compiling would. The process that starts the run
+# (xdist's controller, or the only process) makes the directory; the workers inherit the
+# variable and share it. It is set by configuration, not by JAX's own variable, so that
+# the fits the tests run (and kill) in subprocesses do not write to it. A size limit turns
+# on the cache's file locks, which the two workers need. SUNSTAGE_TESTS_JAX_CACHE=off
+# runs without it.
+_CACHE_VARIABLE = "SUNSTAGE_TESTS_JAX_CACHE"
+_OWNS_CACHE = _CACHE_VARIABLE not in os.environ
+if _OWNS_CACHE:
+    os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="sunstage-tests-jax-cache-")
+if os.environ[_CACHE_VARIABLE] != "off":
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    jax.config.update("jax_compilation_cache_max_size", 8 << 30)
+
 import pytest  # noqa: E402
+
+
+def pytest_unconfigure(config):
+    if _OWNS_CACHE and os.environ[_CACHE_VARIABLE] != "off":  # after every worker is done
+        shutil.rmtree(os.environ[_CACHE_VARIABLE], ignore_errors=True)
+
 
 # The longest test files first, so that the two CI workers (one file each at a time) finish
 # together instead of one running a long file alone at the end. Measured in a two-worker

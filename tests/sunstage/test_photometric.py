@@ -217,3 +217,17 @@ def test_a_coloured_light_is_told_by_the_skin_it_lit(kelvin, skin, tinted):
     for split in (np.ones(3), light):
         factor = photometric.light_tint(skin * split, light / split)["tint_factor"]
         assert (factor > photometric.TINT_TOLERANCE) == tinted, factor
+
+
+@pytest.mark.parametrize("size", [1, 2, 5, 16])
+def test_the_albedo_prior_averages_each_texels_neighbours_inside_the_map(size):
+    import jax.numpy as jnp
+
+    image = np.random.default_rng(size).random((size, size, 3)).astype(np.float32)
+    padded = np.pad(image, ((1, 1), (1, 1), (0, 0)))
+    inside = np.pad(np.ones((size, size)), 1)
+    windows = [(slice(r, r + size), slice(c, c + size)) for r in range(3) for c in range(3)]
+    total = sum(padded[w] for w in windows)
+    count = sum(inside[w] for w in windows)
+    mean = np.asarray(photometric._neighbourhood_mean(jnp.asarray(image)))
+    np.testing.assert_allclose(mean, total / count[..., None], rtol=1e-6)
