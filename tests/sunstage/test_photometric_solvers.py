@@ -2,7 +2,9 @@
 and a non-finite step undone."""
 
 import dataclasses
+import logging
 
+import jax
 import numpy as np
 import pytest
 
@@ -94,7 +96,7 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
     assert np.abs(images["beckmann"] - images["blinn_phong"]).max() > 0.02
 
 
-def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch):
+def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch, caplog):
     config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
                                  search_samples_per_frame=64, alternations=2, sun_steps=1,
                                  displacement_steps=4)  # fmt: skip
@@ -114,7 +116,14 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
 
     monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
     bad = {2}
-    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    jax.clear_caches()  # so that every compilation of this fit's programs is logged
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    # The sun step compiles once per texture level, not again for each new damping value
+    # (5 compilations in this fit when the damping was a static argument).
+    messages = [record.getMessage() for record in caplog.records]
+    sun_step = [m for m in messages if m.startswith("Compiling jit(_direction_step)")]
+    assert len(sun_step) == config.texture_levels
     stages = [h["stage"] for h in fit.history]
     assert stages.count("rollback") == 1 and stages[-1] == "alternation"
     assert np.all(np.isfinite(np.asarray(fit.reflectance.albedo)))
