@@ -158,10 +158,13 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
                                zeros, zeros + 16.0, shadows(start_sun), jnp.ones(n_frames),
                                start_sun, weight, config)  # fmt: skip
     params = PaperParams(
-        albedo=albedo0, k_s=jnp.full(n_regions, 0.05), shininess=jnp.full(n_regions, 16.0),
+        albedo=albedo0, k_s=jnp.full(n_regions, 0.05, jnp.float32),
+        shininess=jnp.full(n_regions, 16.0, jnp.float32),
         sun_direction=jnp.asarray(direction), log_sun_rgb=jnp.log(jnp.maximum(sun_rgb, 1e-3)),
         sky_sh=sky, displacement_mm=jnp.zeros((size, size)), log_exposure=jnp.zeros(n_frames),
     )  # fmt: skip
+    # Every leaf strongly typed (a Python fill is weak): an epoch's outputs are strong, so a
+    # weak start compiled the epoch once more after the first, and again on resuming.
     state = optax.scale_by_adam().init(params)
     first_epoch, history = 0, []
     if resumed is not None and "epoch" in resumed:

@@ -13,7 +13,9 @@ from sunstage.metrics import angle_deg
 from tests.sunstage.photometric_cases import SMALL, truth_inputs
 
 
-def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, model, tmp_path):
+def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
+    sunny, model, tmp_path, caplog
+):
     """``solver = "adam"``: full-batch Adam on everything, soft shadows differentiated."""
     from sunstage.config import PhotometricAdam
 
@@ -33,16 +35,22 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(sunny, 
             raise Stop
 
     checkpoint = tmp_path / "checkpoint.npz"
-    with pytest.raises(Stop):
-        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
-                                    progress=stop_after_the_first_checkpoint)  # fmt: skip
-    with np.load(checkpoint) as saved:
-        assert int(saved["epoch"]) == 20
-    messages = []
-    fit = photometric.photometric_fit(
-        inputs, faces, config, checkpoint=checkpoint,
-        progress=lambda name, step, cost: messages.append((name, step)),
-    )  # fmt: skip
+    jax.clear_caches()  # so that every compilation of the epoch is logged
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        with pytest.raises(Stop):
+            photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
+                                        progress=stop_after_the_first_checkpoint)  # fmt: skip
+        with np.load(checkpoint) as saved:
+            assert int(saved["epoch"]) == 20
+        messages = []
+        fit = photometric.photometric_fit(
+            inputs, faces, config, checkpoint=checkpoint,
+            progress=lambda name, step, cost: messages.append((name, step)),
+        )  # fmt: skip
+    # One compilation of the epoch serves the first epoch, the rest and the resumed run
+    # (3 when the starting specular was weakly typed).
+    logged = [record.getMessage() for record in caplog.records]
+    assert len([m for m in logged if m.startswith("Compiling jit(_epoch)")]) == 1
     assert ("resumed the paper schedule at epoch 20", None) in messages
     steps = [step for name, step in messages if step is not None]
     assert steps[0] == 21 and steps[-1] == 40
