@@ -126,8 +126,9 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     }
     if record_path is not None:
         write_json(record_path, record)
-    # Every candidate compiled its own solver (the config is a static argument), and the
-    # full fit compiles another: drop theirs, or a long process runs out of memory maps
-    # (vm.max_map_count), which LLVM reports as "Cannot allocate memory".
+    # The candidates compiled every step that reads an option they differ in, and the full
+    # fit compiles its own at its sizes: drop the candidates' compilations, or a long
+    # process runs out of memory maps (vm.max_map_count), which LLVM reports as "Cannot
+    # allocate memory".
     jax.clear_caches()
     return dataclasses.replace(config, **chosen), record

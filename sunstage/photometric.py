@@ -70,6 +70,25 @@ class PhotometricError(SunstageError):
     """The photometric fit cannot run on these inputs (no skin seen, NaN in the fit)."""
 
 
+@dataclass(frozen=True)
+class LinearSolve:
+    """What the closed-form light and albedo solves read from a ``PhotometricConfig``.
+
+    It is the static argument of the jitted steps that call them, instead of the whole
+    config: a static argument's every change compiles a step again, and model selection's
+    candidates each change one option that most steps never read."""
+
+    specular_model: str
+    sun_colour: bool
+    sky_ridge: float
+    albedo_smoothness: float
+
+    @classmethod
+    def of(cls, config: PhotometricConfig) -> LinearSolve:
+        return cls(config.specular_model, config.sun_colour, config.sky_ridge,
+                   config.albedo_smoothness)  # fmt: skip
+
+
 class Samples(eqx.Module):
     """The fixed skin pixels the photometric fit evaluates, frame-major ``(N, M, ...)``.
 
@@ -356,7 +375,7 @@ def _fill(image, known):
 
 @eqx.filter_jit
 def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, exposure,
-                 robust, previous, config: PhotometricConfig):  # fmt: skip
+                 robust, previous, config: LinearSolve):  # fmt: skip
     """Return the UV albedo that best explains the samples with everything else fixed.
 
     Per texel and channel, ``rho = sum(w f t) / sum(w f^2)`` over the samples splatted to it
@@ -383,7 +402,7 @@ def solve_albedo(samples, normal, lighting, k_s_px, shininess_px, visibility, ex
 
 @eqx.filter_jit
 def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, exposure,
-                light_dir, robust, config: PhotometricConfig):  # fmt: skip
+                light_dir, robust, config: LinearSolve):  # fmt: skip
     """Return ``(sun_rgb (3,), sky_sh (9, 3))`` by weighted least squares, all else fixed.
 
     The sky's SH bands 1-2 get a ridge (``config.sky_ridge`` times the mean diagonal):
@@ -508,7 +527,7 @@ def _moved(direction, step):
 
 @eqx.filter_jit
 def _search_costs(search: Samples, albedo0, candidates, exposure, weight,
-                  config: PhotometricConfig):  # fmt: skip
+                  config: LinearSolve):  # fmt: skip
     """Return each candidate direction's cost after two alternations (albedo, light),
     unshadowed and without specular (the search only has to land in the right basin)."""
     zeros = jnp.zeros(search.weight.shape)
@@ -536,7 +555,7 @@ def _search_costs(search: Samples, albedo0, candidates, exposure, weight,
 
 
 def _project(samples, normal, reflectance, direction, visibility, exposure, robust,
-             config: PhotometricConfig):  # fmt: skip
+             config: LinearSolve):  # fmt: skip
     """Return ``(reflectance, lighting)`` with the sun RGB, sky and albedo re-solved in
     closed form for a sun ``direction`` (light, then albedo, then light again)."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
@@ -557,7 +576,7 @@ _project_jit = eqx.filter_jit(_project)
 
 @eqx.filter_jit
 def _direction_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
-                    damping, config: PhotometricConfig):  # fmt: skip
+                    damping, config: LinearSolve):  # fmt: skip
     """Return a damped Gauss-Newton step (2,) for the sun direction and the cost before it.
 
     Variable projection: the sun RGB, the sky and the albedo, which all trade against the
@@ -717,7 +736,8 @@ def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exp
 
 @eqx.filter_jit
 def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure, robust, train,
-                   config: PhotometricConfig, n_regions: int):  # fmt: skip
+                   config: LinearSolve, n_regions: int, shininess_grid: tuple[float, ...],
+                   per_region: bool, fit_exposure: bool):  # fmt: skip
     """Return ``(reflectance, lighting, exposure, observed)`` after one pass of the closed-form
     solves: sun RGB and sky, albedo, specular, exposure (each given the others)."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
@@ -729,11 +749,10 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
     reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
     albedo_px, _, _ = _px(reflectance, samples)
     k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
-                                    robust, n_regions, config.shininess_grid,
-                                    config.specular == "region",
+                                    robust, n_regions, shininess_grid, per_region,
                                     config.specular_model)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
-    if config.exposure:
+    if fit_exposure:
         albedo_px, k_s_px, s_px = _px(reflectance, samples)
         unit = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
                               jnp.ones_like(exposure), config.specular_model)  # fmt: skip
@@ -882,7 +901,8 @@ def photometric_fit(
                     opt_state, damping)  # fmt: skip
             reflectance, lighting, exposure, observed = timed(
                 "linear_blocks", _linear_blocks, samples, normal, reflectance, lighting, visibility,
-                exposure, robust, train, config, n_regions,
+                exposure, robust, train, LinearSolve.of(config), n_regions,
+                config.shininess_grid, config.specular == "region", config.exposure,
             )  # fmt: skip
             # Displacement: a few Adam steps per alternation through the shading normals, so
             # that the sun direction is estimated on corrected normals (the coarse mesh's normals
@@ -965,11 +985,12 @@ def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposur
     the sun direction (:func:`_direction_step`), kept only if it lowers the cost."""
     # The damping goes in as an array: a Python float is a static argument of filter_jit,
     # and every new value (it moves by 3x or 10x each step) was a new compilation.
+    solve = LinearSolve.of(config)
     step, before = _direction_step(samples, normal, reflectance, lighting, visibility, exposure,
-                                   robust, jnp.asarray(damping, jnp.float32), config)  # fmt: skip
+                                   robust, jnp.asarray(damping, jnp.float32), solve)  # fmt: skip
     direction = _moved(lighting.sun_direction, step)
     projected, moved = _project_jit(samples, normal, reflectance, direction, visibility, exposure,
-                                    robust, config)  # fmt: skip
+                                    robust, solve)  # fmt: skip
     after, _ = _cost(samples, normal, projected, moved, visibility, exposure, robust, None)
     if after <= float(before):  # False for a NaN step too: it is rejected
         return moved, projected, max(damping / 3, 1e-6)
@@ -1007,7 +1028,9 @@ def sun_search(search: Samples, search_weight, albedo0, candidates, config: Phot
     coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
     albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
     exposure = jnp.ones(search.weight.shape[0])
-    return _search_costs(search, albedo_search, candidates, exposure, search_weight, config)
+    return _search_costs(
+        search, albedo_search, candidates, exposure, search_weight, LinearSolve.of(config)
+    )
 
 
 def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,

@@ -40,6 +40,7 @@ from sunstage.metrics import angle_deg
 from sunstage.photometric import (
     FitInputs,
     Lighting,
+    LinearSolve,
     PhotometricError,
     Reflectance,
     _Shadows,
@@ -156,7 +157,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
     start_sun = jnp.asarray(direction)
     sun_rgb, sky = solve_light(samples, samples.normal, sample_texture(albedo0, samples.uv),
                                zeros, zeros + 16.0, shadows(start_sun), jnp.ones(n_frames),
-                               start_sun, weight, config)  # fmt: skip
+                               start_sun, weight, LinearSolve.of(config))  # fmt: skip
     params = PaperParams(
         albedo=albedo0, k_s=jnp.full(n_regions, 0.05, jnp.float32),
         shininess=jnp.full(n_regions, 16.0, jnp.float32),

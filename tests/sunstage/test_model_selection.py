@@ -1,8 +1,10 @@
 """Model selection: greedy, simplest-first choices by held-out PSNR; records reused."""
 
 import dataclasses
+import logging
 import types
 
+import jax
 import numpy as np
 import pytest
 
@@ -78,7 +80,7 @@ def test_selection_needs_held_out_frames_and_known_options():
     assert record["chosen"] == {"exposure": False}
 
 
-def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
+def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory, caplog):
     """A real selection on a small capture whose frames carry 30% exposure jitter.
 
     Measured held-out PSNR: 23.25 dB with per-frame exposure, 22.79 without. At 15% jitter
@@ -92,7 +94,14 @@ def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory):
     config = dataclasses.replace(SMALL, holdout_every=3, select=("exposure",),
                                  select_samples=512, select_texture_size=32)  # fmt: skip
     inputs, _ = truth_inputs(model, capture, config)
-    _, record = model_selection.select_model(inputs, model.faces, config)
+    jax.clear_caches()  # so that every compilation of the candidates' fits is logged
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        _, record = model_selection.select_model(inputs, model.faces, config)
+    # The two candidates differ in an option that only the linear blocks read: they share
+    # the sun step's compilation (each compiled its own when the whole config was static).
+    logged = [entry.getMessage() for entry in caplog.records]
+    assert len([m for m in logged if m.startswith("Compiling jit(_direction_step)")]) == 1
+    assert len([m for m in logged if m.startswith("Compiling jit(_linear_blocks)")]) == 2
     scores = record["heldout_sample_psnr"]["exposure"]
     assert record["chosen"] == {"exposure": True}, scores
     assert scores["true"] > scores["false"] + config.select_margin_db
