@@ -983,9 +983,9 @@ def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposur
                      damping: float, config: PhotometricConfig):  # fmt: skip
     """Return ``(lighting, reflectance, damping)`` after one damped Gauss-Newton step of
     the sun direction (:func:`_direction_step`), kept only if it lowers the cost."""
+    solve = LinearSolve.of(config)
     # The damping goes in as an array: a Python float is a static argument of filter_jit,
     # and every new value (it moves by 3x or 10x each step) was a new compilation.
-    solve = LinearSolve.of(config)
     step, before = _direction_step(samples, normal, reflectance, lighting, visibility, exposure,
                                    robust, jnp.asarray(damping, jnp.float32), solve)  # fmt: skip
     direction = _moved(lighting.sun_direction, step)

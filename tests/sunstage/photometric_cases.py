@@ -1,7 +1,12 @@
 """Small photometric-fit cases shared by the photometric and model-selection tests."""
 
+import collections
+import contextlib
 import json
+import logging
+import re
 
+import jax
 import numpy as np
 import trimesh
 
@@ -22,6 +27,23 @@ SMALL = PhotometricConfig(
     shadow_resolution=256,
     holdout_every=0,
 )
+
+
+@contextlib.contextmanager
+def compilations(caplog):
+    """Count the block's compilations by jitted function name: ``compiled["_epoch"]``.
+
+    The caches are cleared first, so that every compilation the block needs is one (a
+    persistent-cache hit is still logged as compiling)."""
+    compiled = collections.Counter()
+    jax.clear_caches()
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        start = len(caplog.records)
+        yield compiled
+        for record in caplog.records[start:]:
+            match = re.match(r"Compiling jit\((\w+)\)", record.getMessage())
+            if match:
+                compiled[match.group(1)] += 1
 
 
 def synthetic_capture(tmp_path_factory, model, name, **overrides):

@@ -1,10 +1,8 @@
 """Model selection: greedy, simplest-first choices by held-out PSNR; records reused."""
 
 import dataclasses
-import logging
 import types
 
-import jax
 import numpy as np
 import pytest
 
@@ -87,21 +85,23 @@ def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory, 
     the reduced fits' margin is within their noise: the choice flipped (23.70 against
     23.96 dB) when the capture's skin masks lost their back-face pixels."""
     from morphable import load_builtin
-    from tests.sunstage.photometric_cases import SMALL, synthetic_capture, truth_inputs
+    from tests.sunstage.photometric_cases import (
+        SMALL,
+        compilations,
+        synthetic_capture,
+        truth_inputs,
+    )
 
     model = load_builtin()
     capture = synthetic_capture(tmp_path_factory, model, "jitter", exposure_jitter=0.3)
     config = dataclasses.replace(SMALL, holdout_every=3, select=("exposure",),
                                  select_samples=512, select_texture_size=32)  # fmt: skip
     inputs, _ = truth_inputs(model, capture, config)
-    jax.clear_caches()  # so that every compilation of the candidates' fits is logged
-    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+    with compilations(caplog) as compiled:
         _, record = model_selection.select_model(inputs, model.faces, config)
     # The two candidates differ in an option that only the linear blocks read: they share
     # the sun step's compilation (each compiled its own when the whole config was static).
-    logged = [entry.getMessage() for entry in caplog.records]
-    assert len([m for m in logged if m.startswith("Compiling jit(_direction_step)")]) == 1
-    assert len([m for m in logged if m.startswith("Compiling jit(_linear_blocks)")]) == 2
+    assert compiled["_direction_step"] == 1 and compiled["_linear_blocks"] == 2
     scores = record["heldout_sample_psnr"]["exposure"]
     assert record["chosen"] == {"exposure": True}, scores
     assert scores["true"] > scores["false"] + config.select_margin_db

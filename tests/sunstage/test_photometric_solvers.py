@@ -2,15 +2,13 @@
 and a non-finite step undone."""
 
 import dataclasses
-import logging
 
-import jax
 import numpy as np
 import pytest
 
 from sunstage import photometric
 from sunstage.metrics import angle_deg
-from tests.sunstage.photometric_cases import SMALL, truth_inputs
+from tests.sunstage.photometric_cases import SMALL, compilations, truth_inputs
 
 
 def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
@@ -35,8 +33,7 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
             raise Stop
 
     checkpoint = tmp_path / "checkpoint.npz"
-    jax.clear_caches()  # so that every compilation of the epoch is logged
-    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+    with compilations(caplog) as compiled:
         with pytest.raises(Stop):
             photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
                                         progress=stop_after_the_first_checkpoint)  # fmt: skip
@@ -49,8 +46,7 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
         )  # fmt: skip
     # One compilation of the epoch serves the first epoch, the rest and the resumed run
     # (3 when the starting specular was weakly typed).
-    logged = [record.getMessage() for record in caplog.records]
-    assert len([m for m in logged if m.startswith("Compiling jit(_epoch)")]) == 1
+    assert compiled["_epoch"] == 1
     assert ("resumed the paper schedule at epoch 20", None) in messages
     steps = [step for name, step in messages if step is not None]
     assert steps[0] == 21 and steps[-1] == 40
@@ -124,14 +120,11 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
 
     monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
     bad = {2}
-    jax.clear_caches()  # so that every compilation of this fit's programs is logged
-    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+    with compilations(caplog) as compiled:
         fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
     # The sun step compiles once per texture level, not again for each new damping value
     # (5 compilations in this fit when the damping was a static argument).
-    messages = [record.getMessage() for record in caplog.records]
-    sun_step = [m for m in messages if m.startswith("Compiling jit(_direction_step)")]
-    assert len(sun_step) == config.texture_levels
+    assert compiled["_direction_step"] == config.texture_levels
     stages = [h["stage"] for h in fit.history]
     assert stages.count("rollback") == 1 and stages[-1] == "alternation"
     assert np.all(np.isfinite(np.asarray(fit.reflectance.albedo)))
