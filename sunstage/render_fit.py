@@ -30,7 +30,7 @@ from renderer.interpolate import interpolate, sample_texture
 from renderer.rasterize import rasterize, tile_count
 from renderer.shading import SPECULAR_MODELS, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
-from sunstage.photometric import Lighting, Reflectance
+from sunstage.photometric import Lighting, Reflectance, fibonacci_directions
 
 # Shadow comparison of the photometric fit's defaults (PhotometricConfig), so that a render
 # matches what was fitted.
@@ -40,6 +40,13 @@ SHADOW_BIAS = 0.01
 OLAT_CHUNK = 8
 # Lights per compiled render: ``FitRenderer.render`` pads to a multiple of it.
 LIGHT_BLOCK = 64
+# Directions over the whole sphere at which a renderer first measures its shadow maps' tile
+# needs, so that its shadow budget covers any light from the start. Sized to the light
+# that needed most of them, it would grow (and recompile every render) as lights from other
+# directions came: the built-in head's need at 256² spans 18.8k-25.1k slots over the sphere
+# (median 22.6k), and budgets are rounded to a quarter power of two, so a budget sized for
+# the sphere costs one bucket (about 14%) more slots than a median light's.
+BUDGET_DIRECTIONS = 64
 
 
 class SceneAssets(eqx.Module):
@@ -290,7 +297,9 @@ class FitRenderer:
         return 256 if max(camera.width, camera.height) <= 256 else 512
 
     def _budgets(self, camera, verts, directions, resolution: int) -> dict:
-        # Budgets only grow, in coarse steps, so a sequence of views compiles a few times.
+        # Budgets only grow, in coarse steps, so a sequence of views compiles a few times;
+        # the shadow budget is sized for lights from anywhere the first time (see
+        # BUDGET_DIRECTIONS).
         pos_h, _ = camera.project(verts)
         need = int(tile_count(pos_h, self.assets.faces, camera.resolution))
         self._budget = max(self._budget, _rounded_budget(need))
@@ -299,6 +308,10 @@ class FitRenderer:
             shadow_need = int(
                 _SHADOW_NEED(verts, self.assets.faces, directions, resolution=resolution)
             )
+        if resolution not in self._shadow_budget:
+            sphere = jnp.asarray(fibonacci_directions(BUDGET_DIRECTIONS, -90.0), jnp.float32)
+            sphere_need = _SHADOW_NEED(verts, self.assets.faces, sphere, resolution=resolution)
+            shadow_need = max(shadow_need, int(sphere_need))
         known = self._shadow_budget.get(resolution, 0)
         self._shadow_budget[resolution] = max(known, _rounded_budget(shadow_need))
         return self._known(resolution)

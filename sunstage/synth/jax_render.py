@@ -9,7 +9,9 @@ fit's own image model: benchmark captures are rendered with Mitsuba.
 
 from __future__ import annotations
 
+import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,35 +57,133 @@ def env_lookup(env: jnp.ndarray, directions: jnp.ndarray) -> jnp.ndarray:
     return sample_texture(env, uv)
 
 
+class HeadAssets(NamedTuple):
+    """One subject's mesh and maps, passed to the jitted renders as arguments (not closed
+    over), so that every subject of the same mesh and map sizes shares their compilations."""
+
+    faces: jnp.ndarray  # (F, 3) int32
+    uv_faces: jnp.ndarray  # (F, 3) int32
+    uvs: jnp.ndarray  # (T, 2)
+    neighbors: jnp.ndarray  # (F, 3) int32
+    mask_values: jnp.ndarray  # (F,) int32
+    albedo: jnp.ndarray  # (S, S, 3) linear RGB
+    maps: jnp.ndarray  # (S, S, 2) k_s and shininess
+    displacement_grad: jnp.ndarray  # (S, S, 2)
+
+
+def _surface(assets: HeadAssets, camera, verts, budget, use_maps):
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(
+        pos_h, depth, assets.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
+    )
+    base = safe_normalize(interpolate(vertex_normals(verts, assets.faces), fragments, assets.faces))
+    uv = interpolate(assets.uvs, fragments, assets.uv_faces)
+    points = interpolate(verts, fragments, assets.faces)
+    normal = base
+    if use_maps:
+        dp_du, dp_dv = uv_tangents(verts, assets.faces, assets.uvs, assets.uv_faces)
+        grad = sample_texture(assets.displacement_grad, uv)
+        normal = displaced_normals(
+            base,
+            interpolate(dp_du, fragments, assets.uv_faces),
+            interpolate(dp_dv, fragments, assets.uv_faces),
+            grad,
+        )
+    return fragments, pos_h, normal, uv, points
+
+
+@functools.partial(jax.jit, static_argnames=("budget", "use_maps"))
+def _gbuffer(assets: HeadAssets, camera, verts, *, budget, use_maps):
+    fragments, pos_h, normal, _, points = _surface(assets, camera, verts, budget, use_maps)
+    covered = fragments.mask
+    values = assets.mask_values[jnp.maximum(fragments.triangle_id, 0)]
+    # Where the nearest surface is a back face (the inside of an eyelid's fold, seen past
+    # its rim) the image shows that back face, black under Mitsuba's one-sided BSDFs,
+    # while culled rasterization (this G-buffer, and every fit) sees the skin behind it:
+    # such pixels are not skin measurements.
+    _, depth = camera.project(verts)
+    nearest = rasterize(pos_h, depth, assets.faces, camera.resolution, max_tiles=budget)
+    back_face = nearest.mask & (nearest.triangle_id != fragments.triangle_id)
+    mask = jnp.where(covered, jnp.where(back_face, MASK_IGNORE, values), 0)
+    # Pixels on the silhouette see head and background: ignore them.
+    inside = covered
+    ring = jnp.zeros_like(covered)
+    for axis in (0, 1):
+        for shift in (1, -1):
+            ring = ring | (jnp.roll(inside, shift, axis=axis) != inside)
+    mask = jnp.where(ring, MASK_IGNORE, mask)
+    return {
+        "triangle_id": jnp.where(nearest.mask, fragments.triangle_id, -1),
+        "mask": mask.astype(jnp.uint8),
+        "normal": jnp.where(covered[..., None], normal, 0.0),
+        "points": points,
+        "overflow": fragments.overflow | nearest.overflow,
+    }
+
+
+@jax.jit
+def _background(env, camera):
+    return env_lookup(env, _ray_directions(camera))
+
+
+@functools.partial(jax.jit, static_argnames=("budget", "shadow_budget", "use_maps"))
+def _shade(
+    assets: HeadAssets, camera, verts, sun_dir, sun_rgb, sky_sh9, background, *,
+    budget, shadow_budget, use_maps,
+):  # fmt: skip
+    # The background is looked up apart, so that lat-long maps of every size (the capture's
+    # sky, a test frame's HDRI, none) share this compilation.
+    fragments, pos_h, normal, uv, points = _surface(assets, camera, verts, budget, use_maps)
+    albedo = sample_texture(assets.albedo, uv)
+    maps = sample_texture(assets.maps, uv)
+    k_s = maps[..., 0] if use_maps else jnp.zeros_like(maps[..., 0])
+    view = camera.view_directions(points)
+    shadow = shadow_map(
+        verts, assets.faces, sun_dir, resolution=SHADOW_RESOLUTION,
+        neighbors=assets.neighbors, cull_backfaces=True, max_tiles=shadow_budget,
+    )  # fmt: skip
+    visibility = sun_visibility(points, shadow, sharpness=20000.0, bias=0.01)[..., None]
+    shape = normal.shape
+    diffuse, specular = blinn_phong(
+        albedo, k_s, maps[..., 1], normal, view,
+        jnp.broadcast_to(sun_dir[None, None, :], shape),
+        jnp.broadcast_to(sun_rgb[None, None, :], shape),
+    )  # fmt: skip
+    sky = albedo / math.pi * sh9_irradiance(sky_sh9, normal)
+    radiance = visibility * (diffuse + specular) + sky
+    image = jnp.where(fragments.mask[..., None], radiance, background)
+    image = antialias(image, fragments, pos_h, assets.faces, assets.neighbors)
+    return image, visibility[..., 0], fragments.overflow | shadow.overflow
+
+
 class JaxHead:
     """Our renderer set up for one subject: call :meth:`gbuffer` and :meth:`shade`."""
 
     def __init__(self, model, subject, *, width: int, height: int):
         self.width, self.height = width, height
-        self.faces = jnp.asarray(model.faces)
-        self.uv_faces = jnp.asarray(model.uv_faces)
-        self.uvs = jnp.asarray(model.uvs)
-        self.neighbors = jnp.asarray(triangle_neighbors(np.asarray(model.faces)))
-        self.mask_values = jnp.asarray(triangle_mask_values(model).astype(np.int32))
-        self.albedo = jnp.asarray(subject.albedo)
-        self.maps = jnp.asarray(np.stack([subject.specular, subject.shininess], -1))
-        self.displacement_grad = displacement_gradient(jnp.asarray(subject.displacement))
+        self.assets = HeadAssets(
+            faces=jnp.asarray(model.faces),
+            uv_faces=jnp.asarray(model.uv_faces),
+            uvs=jnp.asarray(model.uvs),
+            neighbors=jnp.asarray(triangle_neighbors(np.asarray(model.faces))),
+            mask_values=jnp.asarray(triangle_mask_values(model).astype(np.int32)),
+            albedo=jnp.asarray(subject.albedo),
+            maps=jnp.asarray(np.stack([subject.specular, subject.shininess], -1)),
+            displacement_grad=displacement_gradient(jnp.asarray(subject.displacement)),
+        )
         self.max_tiles = 0
         self.shadow_tiles = 0
-        self._gbuffer = jax.jit(self._gbuffer_impl, static_argnames=("budget", "use_maps"))
-        self._shade = jax.jit(
-            self._shade_impl, static_argnames=("budget", "shadow_budget", "use_maps")
-        )
 
     def _budgets(self, camera, verts, sun_dir=None) -> tuple[int, int]:
+        faces = self.assets.faces
         pos_h, _ = camera.project(jnp.asarray(verts))
-        need = int(tile_count(pos_h, self.faces, camera.resolution))
+        need = int(tile_count(pos_h, faces, camera.resolution))
         if need > self.max_tiles:
             self.max_tiles = int(need * 1.3) + 256
         if sun_dir is not None:
             shadow_need = int(
                 shadow_tile_count(
-                    jnp.asarray(verts), self.faces, jnp.asarray(sun_dir, jnp.float32),
+                    jnp.asarray(verts), faces, jnp.asarray(sun_dir, jnp.float32),
                     resolution=SHADOW_RESOLUTION,
                 )
             )  # fmt: skip
@@ -91,87 +191,13 @@ class JaxHead:
                 self.shadow_tiles = int(shadow_need * 1.3) + 256
         return self.max_tiles, self.shadow_tiles
 
-    def _surface(self, camera, verts, budget, use_maps):
-        pos_h, depth = camera.project(verts)
-        fragments = rasterize(
-            pos_h, depth, self.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
-        )
-        base = safe_normalize(interpolate(vertex_normals(verts, self.faces), fragments, self.faces))
-        uv = interpolate(self.uvs, fragments, self.uv_faces)
-        points = interpolate(verts, fragments, self.faces)
-        normal = base
-        if use_maps:
-            dp_du, dp_dv = uv_tangents(verts, self.faces, self.uvs, self.uv_faces)
-            grad = sample_texture(self.displacement_grad, uv)
-            normal = displaced_normals(
-                base,
-                interpolate(dp_du, fragments, self.uv_faces),
-                interpolate(dp_dv, fragments, self.uv_faces),
-                grad,
-            )
-        return fragments, pos_h, normal, uv, points
-
-    def _gbuffer_impl(self, camera, verts, *, budget, use_maps):
-        fragments, pos_h, normal, _, points = self._surface(camera, verts, budget, use_maps)
-        covered = fragments.mask
-        values = self.mask_values[jnp.maximum(fragments.triangle_id, 0)]
-        # Where the nearest surface is a back face (the inside of an eyelid's fold, seen past
-        # its rim) the image shows that back face, black under Mitsuba's one-sided BSDFs,
-        # while culled rasterization (this G-buffer, and every fit) sees the skin behind it:
-        # such pixels are not skin measurements.
-        _, depth = camera.project(verts)
-        nearest = rasterize(pos_h, depth, self.faces, camera.resolution, max_tiles=budget)
-        back_face = nearest.mask & (nearest.triangle_id != fragments.triangle_id)
-        mask = jnp.where(covered, jnp.where(back_face, MASK_IGNORE, values), 0)
-        # Pixels on the silhouette see head and background: ignore them.
-        inside = covered
-        ring = jnp.zeros_like(covered)
-        for axis in (0, 1):
-            for shift in (1, -1):
-                ring = ring | (jnp.roll(inside, shift, axis=axis) != inside)
-        mask = jnp.where(ring, MASK_IGNORE, mask)
-        return {
-            "triangle_id": jnp.where(nearest.mask, fragments.triangle_id, -1),
-            "mask": mask.astype(jnp.uint8),
-            "normal": jnp.where(covered[..., None], normal, 0.0),
-            "points": points,
-            "overflow": fragments.overflow | nearest.overflow,
-        }
-
     def gbuffer(self, camera, verts, *, use_maps: bool = True) -> dict:
         """Return NumPy ``triangle_id``, ``mask`` (uint8), world ``normal`` and ``points``."""
         budget, _ = self._budgets(camera, verts)
-        out = self._gbuffer(camera, jnp.asarray(verts), budget=budget, use_maps=use_maps)
+        out = _gbuffer(self.assets, camera, jnp.asarray(verts), budget=budget, use_maps=use_maps)
         result = {k: np.asarray(v) for k, v in out.items()}
         assert not result.pop("overflow"), "tile budget overflow"
         return result
-
-    def _shade_impl(
-        self, camera, verts, sun_dir, sun_rgb, sky_sh9, background_env, *,
-        budget, shadow_budget, use_maps,
-    ):  # fmt: skip
-        fragments, pos_h, normal, uv, points = self._surface(camera, verts, budget, use_maps)
-        albedo = sample_texture(self.albedo, uv)
-        maps = sample_texture(self.maps, uv)
-        k_s = maps[..., 0] if use_maps else jnp.zeros_like(maps[..., 0])
-        view = camera.view_directions(points)
-        shadow = shadow_map(
-            verts, self.faces, sun_dir, resolution=SHADOW_RESOLUTION,
-            neighbors=self.neighbors, cull_backfaces=True, max_tiles=shadow_budget,
-        )  # fmt: skip
-        visibility = sun_visibility(points, shadow, sharpness=20000.0, bias=0.01)[..., None]
-        shape = normal.shape
-        diffuse, specular = blinn_phong(
-            albedo, k_s, maps[..., 1], normal, view,
-            jnp.broadcast_to(sun_dir[None, None, :], shape),
-            jnp.broadcast_to(sun_rgb[None, None, :], shape),
-        )  # fmt: skip
-        sky = albedo / math.pi * sh9_irradiance(sky_sh9, normal)
-        radiance = visibility * (diffuse + specular) + sky
-        background = env_lookup(background_env, _ray_directions(camera))
-        image = jnp.where(fragments.mask[..., None], radiance, background)
-        image = antialias(image, fragments, pos_h, self.faces, self.neighbors)
-        return image, visibility[..., 0], fragments.overflow | shadow.overflow
 
     def shade(
         self, camera, verts, sun_dir, sun_rgb, sky_sh9, background_env, *, use_maps: bool = True
@@ -183,9 +209,10 @@ class JaxHead:
         """
         sun_dir = jnp.asarray(sun_dir, jnp.float32)
         budget, shadow_budget = self._budgets(camera, verts, sun_dir)
-        image, visibility, overflow = self._shade(
-            camera, jnp.asarray(verts), sun_dir, jnp.asarray(sun_rgb, jnp.float32),
-            jnp.asarray(sky_sh9, jnp.float32), jnp.asarray(background_env, jnp.float32),
+        background = _background(jnp.asarray(background_env, jnp.float32), camera)
+        image, visibility, overflow = _shade(
+            self.assets, camera, jnp.asarray(verts), sun_dir, jnp.asarray(sun_rgb, jnp.float32),
+            jnp.asarray(sky_sh9, jnp.float32), background,
             budget=budget, shadow_budget=shadow_budget, use_maps=use_maps,
         )  # fmt: skip
         assert not bool(overflow), "tile budget overflow"

@@ -49,8 +49,13 @@ def test_truth_fit_re_renders_its_capture(fit_dir, tmp_path):
 def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, caplog):
     """No light, one light and five render through one compilation (the lights padded
     to a block), and only the given lights add: rendering is linear in the lights, so five
-    together equal the sum of each alone (without a sky)."""
+    together equal the sum of each alone (without a sky). A light from the side whose shadow
+    map needs the most tile slots, after one that needs the fewest, compiles nothing more:
+    the first render sized the shadow budget for lights from anywhere."""
+    import jax.numpy as jnp
+
     from sunstage import render_fit
+    from sunstage.photometric import fibonacci_directions
     from tests.sunstage.photometric_cases import compilations
 
     scene = lightstage.load_fit(fit_dir)
@@ -61,8 +66,19 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     lights /= np.linalg.norm(lights, axis=1, keepdims=True)
     rgb = np.linspace(0.3, 0.9, 15, dtype=np.float32).reshape(5, 3)
     sky = np.zeros((9, 3), np.float32)
-    renderer.render(camera, verts, lights, rgb, sky)  # sizes the tile budgets for all
+    sphere = fibonacci_directions(256, -90.0)
+    resolution = renderer.shadow_resolution_for(camera)
+    needs = [
+        int(render_fit._SHADOW_NEED(jnp.asarray(verts), renderer.assets.faces,
+                                    jnp.asarray(d[None]), resolution=resolution))
+        for d in sphere
+    ]  # fmt: skip
+    fewest, most = sphere[int(np.argmin(needs))], sphere[int(np.argmax(needs))]
+    # Sized for the fewest slots alone, the budget would not hold the most.
+    assert render_fit._rounded_budget(max(needs)) > render_fit._rounded_budget(min(needs))
     with compilations(caplog) as compiled:
+        renderer.render(camera, verts, fewest, rgb[0], sky)
+        renderer.render(camera, verts, most, rgb[0], sky)
         together = renderer.render(camera, verts, lights, rgb, sky)[0]
         alone = [renderer.render(camera, verts, lights[k], rgb[k], sky)[0] for k in range(5)]
         none = renderer.render(camera, verts, lights[:0], rgb[:0], sky)[0]

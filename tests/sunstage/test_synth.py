@@ -155,6 +155,7 @@ def test_diffuse_frame_mitsuba_matches_ours():
     from renderer.camera import pinhole_from_c2w_gl
     from renderer.geometry import vertex_normals
     from renderer.shading import sh9_from_env
+    from sunstage.synth import jax_render
     from sunstage.synth.generate import _look_at
     from sunstage.synth.jax_render import JaxHead
     from sunstage.synth.mitsuba_render import MitsubaHead, env_emitter, sun_emitter, sun_occluded
@@ -198,6 +199,17 @@ def test_diffuse_frame_mitsuba_matches_ours():
         use_maps=False,
     )  # fmt: skip
     buffers = ours_head.gbuffer(camera, verts, use_maps=False)
+    # A background map of another size (a test frame's HDRI, an OLAT frame's none) shares
+    # the compiled frame, and changes only the background.
+    compiled = jax_render._shade._cache_size()
+    grey = np.full((4, 8, 3), 0.5, np.float32)
+    on_grey, _ = ours_head.shade(
+        camera, verts, sun_dir, sun_rgb, sh9_from_env(jnp.asarray(env)), grey, use_maps=False
+    )
+    assert jax_render._shade._cache_size() == compiled
+    head = ndimage.binary_dilation(buffers["triangle_id"] >= 0, iterations=2)
+    np.testing.assert_allclose(on_grey[~head], 0.5, atol=1e-6)
+    np.testing.assert_array_equal(on_grey[buffers["mask"] == 255], ours[buffers["mask"] == 255])
     occluded = sun_occluded(scene, buffers["points"], buffers["normal"], sun_dir)
     lit = (visibility > 0.5) & ~occluded.reshape(size, size)
     region = ndimage.binary_erosion(buffers["mask"] == 255, iterations=2) & lit
