@@ -27,6 +27,7 @@ subproblem, so a handful of alternations converge.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -1012,6 +1013,7 @@ def settled(history: list[dict], config: PhotometricConfig) -> dict:
             "converged": converged}  # fmt: skip
 
 
+@functools.partial(jax.jit, static_argnames="size")  # ~130 operations: one compilation
 def initial_albedo(samples: Samples, weight, size: int):
     """Return ``(albedo (T, T, 3), count (T, T, 1))``: every texel's mean colour, filled and
     scaled to a maximum of 0.5 (the shading is unknown: a flat grey light), and how many

@@ -16,9 +16,11 @@ Everything a user or another tool needs without importing the package:
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -43,6 +45,34 @@ def region_maps(model, size: int, names: tuple[str, ...], *values: np.ndarray) -
 def uv_normal_map(model, verts: np.ndarray, displacement: np.ndarray) -> np.ndarray:
     """Return ``(T, T, 3)`` unit normals in the model frame per texel, displacement applied
     (zeros where no triangle covers the texel), by rasterizing the mesh in UV space."""
+    uvs, uv_faces = jnp.asarray(model.uvs, jnp.float32), jnp.asarray(model.uv_faces)
+    size = displacement.shape[0]
+    budget = int(_uv_tile_need(uvs, uv_faces, size)) + 256
+    normal, overflow = _uv_normals(
+        jnp.asarray(model.faces), uv_faces, uvs, jnp.asarray(verts, jnp.float32),
+        jnp.asarray(displacement, jnp.float32), budget=budget,
+    )  # fmt: skip
+    assert not bool(overflow), "UV rasterizer tile budget overflow"
+    return np.asarray(normal)
+
+
+def _uv_positions(uvs, size: int):
+    """Return the UV layout as homogeneous pixel positions of a ``size``² texture: texel
+    (row, col) centre sits at u = (col + 0.5) / T, v = 1 - (row + 0.5) / T."""
+    return jnp.stack([uvs[:, 0] * size, (1.0 - uvs[:, 1]) * size, jnp.ones(uvs.shape[0])], -1)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _uv_tile_need(uvs, uv_faces, size: int):
+    from renderer.rasterize import tile_count
+
+    return tile_count(_uv_positions(uvs, size), uv_faces, (size, size))
+
+
+# One compiled program: run op by op, its ~180 operations cost a compilation each in every
+# process that writes a fit (about 10 s of ``sunstage fit``'s outputs, measured).
+@functools.partial(jax.jit, static_argnames="budget")
+def _uv_normals(faces, uv_faces, uvs, verts, displacement, *, budget: int):
     from renderer.geometry import (
         displaced_normals,
         displacement_gradient,
@@ -54,30 +84,32 @@ def uv_normal_map(model, verts: np.ndarray, displacement: np.ndarray) -> np.ndar
     from renderer.rasterize import rasterize
 
     size = displacement.shape[0]
-    uvs = jnp.asarray(model.uvs)
-    uv_faces = jnp.asarray(model.uv_faces)
-    faces = jnp.asarray(model.faces)
-    verts = jnp.asarray(verts)
-    # Texel (row, col) centre sits at u = (col + 0.5) / T, v = 1 - (row + 0.5) / T.
-    pos_h = jnp.stack([uvs[:, 0] * size, (1.0 - uvs[:, 1]) * size, jnp.ones(uvs.shape[0])], -1)
-    fragments = rasterize(pos_h, jnp.zeros(uvs.shape[0]), uv_faces, (size, size))
+    fragments = rasterize(
+        _uv_positions(uvs, size), jnp.zeros(uvs.shape[0]), uv_faces, (size, size),
+        max_tiles=budget,
+    )  # fmt: skip
     base = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
     dp_du, dp_dv = uv_tangents(verts, faces, uvs, uv_faces)
     uv = interpolate(uvs, fragments, uv_faces)
-    gradient = sample_texture(displacement_gradient(jnp.asarray(displacement)), uv)
+    gradient = sample_texture(displacement_gradient(displacement), uv)
     normal = displaced_normals(
         base, interpolate(dp_du, fragments, uv_faces), interpolate(dp_dv, fragments, uv_faces),
         gradient,
     )  # fmt: skip
-    return np.asarray(jnp.where(fragments.mask[..., None], normal, 0.0))
+    return jnp.where(fragments.mask[..., None], normal, 0.0), fragments.overflow
 
 
 def sky_map(sky_sh: np.ndarray, height: int = 64) -> np.ndarray:
     """Return the SH9 sky radiance on a ``(height, 2 height, 3)`` lat-long map (clamped >= 0)."""
+    return np.asarray(_sky_map(jnp.asarray(sky_sh, jnp.float32), height))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _sky_map(sky_sh, height: int):
     from renderer.shading import env_directions, sh9_basis
 
     directions, _ = env_directions(height, 2 * height)
-    return np.maximum(np.asarray(sh9_basis(directions) @ jnp.asarray(sky_sh)), 0.0)
+    return jnp.maximum(sh9_basis(directions) @ sky_sh, 0.0)
 
 
 def write_obj(path: Path, verts: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
