@@ -19,10 +19,19 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from renderer.shading import env_light_split
 from sunstage.errors import SunstageError
 from sunstage.photometric import Lighting, Reflectance
+from sunstage.synth.jax_render import env_lookup
+
+# Each one compiled program: run op by op, they compile about fifty one-operation programs
+# in every command that lights by a map or shows one behind the head.
+_ENV_LIGHT_SPLIT = jax.jit(env_light_split, static_argnums=(1, 2))
+_ENV_LOOKUP = jax.jit(env_lookup)
 
 LIGHT_STAGE_COUNT = 331  # lights of a USC Light Stage X style sphere
 
@@ -157,7 +166,6 @@ def olat_weights(env: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, n
     """Return ``(irradiance (L, 3), solid_angle (L,))``: the map integrated over each
     light's cell (the directions nearest to it, a spherical Voronoi cell), so that
     ``sum_l irradiance_l OLAT_l`` relights with the map."""
-    import jax.numpy as jnp
 
     from renderer.shading import downsample_env, env_directions
 
@@ -194,13 +202,9 @@ def env_lights(env: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.
     """Return ``(directions (N, 3), irradiance (N, 3), remainder_sh9 (9, 3))``: the map's
     ``count`` most powerful cells as shadowed lights, the rest as an unshadowed SH9 sky
     (:func:`renderer.shading.env_light_split`)."""
-    import jax.numpy as jnp
-
-    from renderer.shading import env_light_split
-
     env = np.asarray(env, np.float32)
     grid = _light_grid(env.shape[:2], count)
-    directions, irradiance, remainder = env_light_split(jnp.asarray(env), count, grid)
+    directions, irradiance, remainder = _ENV_LIGHT_SPLIT(jnp.asarray(env), count, grid)
     return np.asarray(directions), np.asarray(irradiance), np.asarray(remainder)
 
 
@@ -451,7 +455,6 @@ def orbit_cameras(camera, center, count: int, degrees: float = 360.0) -> list:
     """Return ``count`` cameras turned about the vertical axis through ``center`` (world),
     from ``camera``'s pose, over ``degrees`` (a turntable seen from a fixed camera is the same
     with the light turning too; here the light stays put, as the sun would)."""
-    import jax.numpy as jnp
 
     from renderer.camera import PinholeCamera
 
@@ -485,7 +488,6 @@ def dolly_zoom_cameras(camera, center, count: int, near: float = 0.6, far: float
     """Return ``count`` cameras moved along the line to ``center`` from ``near`` to ``far``
     times the original distance, focal length scaled with the distance so that the face
     keeps its size while the perspective changes (the "vertigo" shot)."""
-    import jax.numpy as jnp
 
     from renderer.camera import PinholeCamera
 
@@ -682,11 +684,7 @@ def _push_pull(image: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 def env_background(env: np.ndarray, camera) -> np.ndarray:
     """Return the lat-long ``env`` seen through ``camera`` (bilinear), ``(H, W, 3)``."""
-    import jax.numpy as jnp
-
-    from sunstage.synth.jax_render import env_lookup
-
-    return np.asarray(env_lookup(jnp.asarray(env), jnp.asarray(ray_directions(camera))))
+    return np.asarray(_ENV_LOOKUP(jnp.asarray(env), jnp.asarray(ray_directions(camera))))
 
 
 def composite(image: np.ndarray, alpha: np.ndarray, background: np.ndarray | None) -> np.ndarray:

@@ -1044,16 +1044,12 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
     samples = inputs.samples
     weight = samples.weight * jnp.asarray(inputs.train)[:, None]
     tick = time.perf_counter()
-    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    pred = _prediction(samples, normal, reflectance, lighting, visibility, exposure)
     if scores_only:
-        pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
-                              exposure, config.specular_model)  # fmt: skip
         return SceneFit(lighting=lighting, reflectance=reflectance, exposure=exposure,
                         regions=inputs.regions, diagnostics=_scores(pred, samples, inputs.train),
                         timings=timings, history=tuple(history))  # fmt: skip
-    few = subsample(samples, min(512, samples.weight.shape[1]))
-    few_normal = shading_normals(few, reflectance.displacement)
-    few_px = _px(reflectance, few)
+    few, few_normal, few_px = _subsampled(samples, reflectance, min(512, samples.weight.shape[1]))
     few_vis = visibility[:, : few.weight.shape[1]]
     cov = _direction_covariance(few, few_normal, few_px[0], lighting, few_px[1], few_px[2],
                                 few_vis, exposure, robust[:, : few.weight.shape[1]],
@@ -1068,8 +1064,6 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
                                observed,
                                std_deg, settled(history, config), search_costs, candidates,
                                inputs)  # fmt: skip
-    pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure,
-                          config.specular_model)  # fmt: skip
     diagnostics.update(_scores(pred, samples, inputs.train))
     diagnostics["sun_direction_std_deg_hessian"] = round(hessian_deg, 4)
     diagnostics["sun_direction_std_deg_jackknife"] = round(jackknife_deg, 4)
@@ -1084,6 +1078,36 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
         timings={k: round(v, 3) for k, v in timings.items()},
         history=tuple(history),
     )
+
+
+# The end of a fit, each one compiled program: run op by op, finishing a fit compiled
+# about a hundred one-operation programs in every process that fits.
+@eqx.filter_jit
+def _prediction(samples, normal, reflectance, lighting, visibility, exposure):
+    """Return the model's linear RGB ``(N, M, 3)`` at the samples (:func:`render_samples`)."""
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    return render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
+                          exposure, reflectance.specular_model)  # fmt: skip
+
+
+@eqx.filter_jit
+def _subsampled(samples, reflectance, count: int):
+    """Return the first ``count`` samples of each frame, their shading normals and
+    :func:`_px` values."""
+    few = subsample(samples, count)
+    return few, shading_normals(few, reflectance.displacement), _px(reflectance, few)
+
+
+@eqx.filter_jit
+def _lit_terms(samples, normal, lighting, visibility, weight, size: int):
+    """Return what :func:`_diagnostics` measures at the samples: the sun's cosine, the
+    sky's irradiance, which samples the sun lit, and each texel's lit-sample weight."""
+    cos_l = jnp.sum(normal * lighting.sun_direction[None, None, :], axis=-1)
+    sky = sh9_irradiance(lighting.sky_sh, normal)
+    lit = (visibility > 0.5) & (cos_l > 0) & (weight > 0)
+    uv_lit = _splat(samples.uv, jnp.ones_like(samples.weight)[..., None],
+                    lit.astype(jnp.float32), size)[..., 0]  # fmt: skip
+    return cos_l, sky, lit, uv_lit
 
 
 def _jackknife_sun_deg(
@@ -1176,16 +1200,18 @@ def _diagnostics(samples, normal, lighting, reflectance, visibility, weight, obs
     # Irradiance at normal incidence: the sun's E against the sky's mean irradiance (pi L00 Y00).
     sky_irradiance = math.pi * 0.282095 * sky[0]
     sun_to_sky = float(np.mean(sun_rgb) / max(float(np.mean(sky_irradiance)), 1e-6))
-    cos_l = np.asarray(jnp.sum(normal * lighting.sun_direction[None, None, :], axis=-1))
+    cos_l, sky_irradiance_px, lit, uv_lit = (
+        np.asarray(a)
+        for a in _lit_terms(samples, normal, lighting, visibility, weight, inputs.texture_size)
+    )
     w = np.asarray(weight) > 0
     # The light the skin received on average (sun and sky), and the skin's median albedo.
     sun_part = (np.asarray(visibility) * np.maximum(cos_l, 0))[w].mean() * sun_rgb
-    sky_part = np.asarray(sh9_irradiance(lighting.sky_sh, normal))[w].mean(axis=0)
+    sky_part = sky_irradiance_px[w].mean(axis=0)
     albedo = np.asarray(reflectance.albedo)
     seen = np.asarray(observed) > 0.5
     skin_albedo = np.median(albedo[seen], axis=0) if seen.any() else albedo.reshape(-1, 3).mean(0)
     tint = light_tint(skin_albedo, sun_part + sky_part)
-    lit = (np.asarray(visibility) > 0.5) & (cos_l > 0) & w
     texels_total = float(np.sum(observed > 0)) or 1.0
     # Sun angle range per region: spread of the angle between normal and sun over samples.
     angles = np.degrees(np.arccos(np.clip(cos_l, -1, 1)))
@@ -1196,9 +1222,7 @@ def _diagnostics(samples, normal, lighting, reflectance, visibility, weight, obs
         if sel.sum() >= 20:
             lo, hi = np.percentile(angles[sel], [5, 95])
             region_range[name] = round(float(hi - lo), 1)
-    uv_lit = _splat(samples.uv, jnp.ones_like(samples.weight)[..., None],
-                    jnp.asarray(lit, jnp.float32), inputs.texture_size)[..., 0]  # fmt: skip
-    never_lit = float(np.sum((observed > 0) & (np.asarray(uv_lit) < 0.5)) / texels_total)
+    never_lit = float(np.sum((observed > 0) & (uv_lit < 0.5)) / texels_total)
     # Second-best basin of the search: a competing direction far from the best, nearly as good.
     costs = np.asarray(search_costs)
     order = np.argsort(costs)
