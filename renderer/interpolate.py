@@ -7,6 +7,7 @@ from typing import Literal
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from renderer.geometry import displaced_normals, safe_normalize, uv_tangents, vertex_normals
 from renderer.rasterize import Fragments
 
 
@@ -83,3 +84,30 @@ def sample_texture(
         sum(weights[k] * block[..., k * channels + c] for k in range(4)) for c in range(channels)
     ]
     return jnp.stack(values, axis=-1)
+
+
+def surface_normals(
+    verts: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    uvs: Float[Array, "U 2"],
+    uv_faces: Int[Array, "F 3"],
+    fragments: Fragments,
+    displacement_grad: Float[Array, "TH TW 2"] | None = None,
+) -> tuple[Float[Array, "H W 3"], Float[Array, "H W 2"]]:
+    """Return ``(normal, uv)`` per pixel: the interpolated vertex normal, displaced by a UV
+    displacement map's gradient (:func:`renderer.geometry.displacement_gradient`) when one
+    is given (:func:`renderer.geometry.displaced_normals`), and the texture coordinates.
+
+    ``uvs`` and ``uv_faces`` are the seam-split UV layout (see :func:`interpolate`).
+    """
+    normal = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
+    uv = interpolate(uvs, fragments, uv_faces)
+    if displacement_grad is not None:
+        dp_du, dp_dv = uv_tangents(verts, faces, uvs, uv_faces)
+        normal = displaced_normals(
+            normal,
+            interpolate(dp_du, fragments, uv_faces),
+            interpolate(dp_dv, fragments, uv_faces),
+            sample_texture(displacement_grad, uv),
+        )
+    return normal, uv

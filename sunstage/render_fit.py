@@ -19,14 +19,10 @@ from jaxtyping import Array, Float, Int
 
 from renderer.antialias import antialias
 from renderer.geometry import (
-    displaced_normals,
     displacement_gradient,
-    safe_normalize,
     triangle_neighbors,
-    uv_tangents,
-    vertex_normals,
 )
-from renderer.interpolate import interpolate, sample_texture
+from renderer.interpolate import interpolate, sample_texture, surface_normals
 from renderer.rasterize import rasterize, tile_count
 from renderer.shading import SPECULAR_MODELS, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
@@ -88,16 +84,9 @@ def _surface(assets: SceneAssets, camera, verts, budget: int) -> _Surface:
     fragments = rasterize(
         pos_h, depth, assets.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
     )
-    base = safe_normalize(interpolate(vertex_normals(verts, assets.faces), fragments, assets.faces))
-    uv = interpolate(assets.uvs, fragments, assets.uv_faces)
+    normal, uv = surface_normals(verts, assets.faces, assets.uvs, assets.uv_faces, fragments,
+                                 assets.displacement_grad)  # fmt: skip
     points = interpolate(verts, fragments, assets.faces)
-    dp_du, dp_dv = uv_tangents(verts, assets.faces, assets.uvs, assets.uv_faces)
-    normal = displaced_normals(
-        base,
-        interpolate(dp_du, fragments, assets.uv_faces),
-        interpolate(dp_dv, fragments, assets.uv_faces),
-        sample_texture(assets.displacement_grad, uv),
-    )
     return _Surface(
         fragments=fragments,
         pos_h=pos_h,

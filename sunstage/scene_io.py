@@ -73,14 +73,8 @@ def _uv_tile_need(uvs, uv_faces, size: int):
 # process that writes a fit (about 10 s of ``sunstage fit``'s outputs, measured).
 @functools.partial(jax.jit, static_argnames="budget")
 def _uv_normals(faces, uv_faces, uvs, verts, displacement, *, budget: int):
-    from renderer.geometry import (
-        displaced_normals,
-        displacement_gradient,
-        safe_normalize,
-        uv_tangents,
-        vertex_normals,
-    )
-    from renderer.interpolate import interpolate, sample_texture
+    from renderer.geometry import displacement_gradient
+    from renderer.interpolate import surface_normals
     from renderer.rasterize import rasterize
 
     size = displacement.shape[0]
@@ -88,14 +82,8 @@ def _uv_normals(faces, uv_faces, uvs, verts, displacement, *, budget: int):
         _uv_positions(uvs, size), jnp.zeros(uvs.shape[0]), uv_faces, (size, size),
         max_tiles=budget,
     )  # fmt: skip
-    base = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
-    dp_du, dp_dv = uv_tangents(verts, faces, uvs, uv_faces)
-    uv = interpolate(uvs, fragments, uv_faces)
-    gradient = sample_texture(displacement_gradient(displacement), uv)
-    normal = displaced_normals(
-        base, interpolate(dp_du, fragments, uv_faces), interpolate(dp_dv, fragments, uv_faces),
-        gradient,
-    )  # fmt: skip
+    normal, _ = surface_normals(verts, faces, uvs, uv_faces, fragments,
+                                displacement_gradient(displacement))  # fmt: skip
     return jnp.where(fragments.mask[..., None], normal, 0.0), fragments.overflow
 
 

@@ -19,14 +19,11 @@ import numpy as np
 
 from renderer.antialias import antialias
 from renderer.geometry import (
-    displaced_normals,
     displacement_gradient,
     safe_normalize,
     triangle_neighbors,
-    uv_tangents,
-    vertex_normals,
 )
-from renderer.interpolate import interpolate, sample_texture
+from renderer.interpolate import interpolate, sample_texture, surface_normals
 from renderer.rasterize import rasterize, tile_count
 from renderer.shading import blinn_phong, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
@@ -76,19 +73,9 @@ def _surface(assets: HeadAssets, camera, verts, budget, use_maps):
     fragments = rasterize(
         pos_h, depth, assets.faces, camera.resolution, max_tiles=budget, cull_backfaces=True
     )
-    base = safe_normalize(interpolate(vertex_normals(verts, assets.faces), fragments, assets.faces))
-    uv = interpolate(assets.uvs, fragments, assets.uv_faces)
+    normal, uv = surface_normals(verts, assets.faces, assets.uvs, assets.uv_faces, fragments,
+                                 assets.displacement_grad if use_maps else None)  # fmt: skip
     points = interpolate(verts, fragments, assets.faces)
-    normal = base
-    if use_maps:
-        dp_du, dp_dv = uv_tangents(verts, assets.faces, assets.uvs, assets.uv_faces)
-        grad = sample_texture(assets.displacement_grad, uv)
-        normal = displaced_normals(
-            base,
-            interpolate(dp_du, fragments, assets.uv_faces),
-            interpolate(dp_dv, fragments, assets.uv_faces),
-            grad,
-        )
     return fragments, pos_h, normal, uv, points
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from renderer.interpolate import interpolate, sample_texture
+from renderer.interpolate import interpolate, sample_texture, surface_normals
 from tests.renderer.reference import jit_rasterize
 
 
@@ -32,6 +32,33 @@ def test_interpolating_positions_gives_points_on_the_triangle():
     normal = np.cross(verts[1] - verts[0], verts[2] - verts[0])
     np.testing.assert_allclose((points[mask] - np.asarray(verts[0])) @ normal, 0.0, atol=1e-4)
     assert (points[~mask] == 0).all()
+
+
+def test_surface_normals_of_a_plane_with_and_without_a_displacement_slope():
+    # The plane z = 2 with u, v = (x + 2) / 5, (y + 2) / 5: dp/du = (5, 0, 0), dp/dv =
+    # (0, 5, 0). A displacement rising by a per unit u tilts the normal n to n - (a / 5) x.
+    fx, cx, size = 30.0, 16.0, 32
+    verts = jnp.array([[-2.0, -2.0, 2.0], [3.0, -2.0, 2.0], [-2.0, 3.0, 2.0]])
+    pos_h = jnp.stack(
+        [fx * verts[:, 0] + cx * verts[:, 2], fx * verts[:, 1] + cx * verts[:, 2], verts[:, 2]], -1
+    )
+    faces = jnp.array([[0, 1, 2]], jnp.int32)
+    uvs = (verts[:, :2] + 2.0) / 5.0
+    fragments = jit_rasterize(pos_h, verts[:, 2], faces, (size, size))
+    mask = np.asarray(fragments.mask)
+    flat, uv = (np.asarray(a) for a in surface_normals(verts, faces, uvs, faces, fragments))
+    n = flat[mask][0]
+    np.testing.assert_allclose(np.abs(n), [0.0, 0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(flat[mask], np.broadcast_to(n, flat[mask].shape), atol=1e-6)
+    points = np.asarray(interpolate(verts, fragments, faces))
+    np.testing.assert_allclose(uv[mask], (points[mask][:, :2] + 2.0) / 5.0, atol=1e-5)
+    slope = 0.5
+    gradient = jnp.broadcast_to(jnp.array([slope, 0.0]), (8, 8, 2))
+    tilted, _ = surface_normals(verts, faces, uvs, faces, fragments, gradient)
+    expected = n - slope / 5.0 * np.array([1.0, 0.0, 0.0])
+    expected /= np.linalg.norm(expected)
+    expected = np.broadcast_to(expected, flat[mask].shape)
+    np.testing.assert_allclose(np.asarray(tilted)[mask], expected, atol=1e-5)
 
 
 def _bilinear_reference(texture, u, v, wrap):
