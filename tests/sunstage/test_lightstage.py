@@ -52,8 +52,10 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     together equal the sum of each alone (without a sky). A light from the side whose shadow
     map needs the most tile slots, after one that needs the fewest, compiles nothing more:
     the first render sized the shadow budget for lights from anywhere."""
+    import jax
     import jax.numpy as jnp
 
+    from renderer.shadow import shadow_tile_count
     from sunstage import render_fit
     from sunstage.photometric import fibonacci_directions
     from tests.sunstage.photometric_cases import compilations
@@ -68,14 +70,14 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     sky = np.zeros((9, 3), np.float32)
     sphere = fibonacci_directions(256, -90.0)
     resolution = renderer.shadow_resolution_for(camera)
-    needs = [
-        int(render_fit._SHADOW_NEED(jnp.asarray(verts), renderer.assets.faces,
-                                    jnp.asarray(d[None]), resolution=resolution))
-        for d in sphere
-    ]  # fmt: skip
+    need = jax.jit(jax.vmap(lambda d: shadow_tile_count(
+        jnp.asarray(verts), renderer.assets.faces, d, resolution=resolution)))  # fmt: skip
+    needs = np.asarray(need(jnp.asarray(sphere)))
     fewest, most = sphere[int(np.argmin(needs))], sphere[int(np.argmax(needs))]
     # Sized for the fewest slots alone, the budget would not hold the most.
-    assert render_fit._rounded_budget(max(needs)) > render_fit._rounded_budget(min(needs))
+    assert render_fit._rounded_budget(int(needs.max())) > render_fit._rounded_budget(
+        int(needs.min())
+    )
     with compilations(caplog) as compiled:
         renderer.render(camera, verts, fewest, rgb[0], sky)
         renderer.render(camera, verts, most, rgb[0], sky)
