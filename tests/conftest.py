@@ -3,6 +3,7 @@
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 
@@ -43,12 +44,14 @@ def pytest_unconfigure(config):
 
 # The longest test files first, so that the two CI workers (one file each at a time) finish
 # together instead of one running a long file alone at the end. Measured in a two-worker
-# run: 390, 300, 240, 170 and 150 seconds.
+# run: 178, 121, 109, 183 and 98 seconds. xdist hands out the first four alternately (the
+# first and third to one worker), so the two files that fit the "sunny" capture start on
+# different workers at different times: the second finds it built (``built_once``).
 LONGEST_FIRST = (
     "tests/sunstage/test_photometric.py",
-    "tests/sunstage/test_photometric_solvers.py",
     "tests/sunstage/test_cli.py",
     "tests/sunstage/test_lightstage.py",
+    "tests/sunstage/test_photometric_solvers.py",
     "tests/sunstage/test_coarse.py",
 )
 
@@ -58,22 +61,50 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
 
 
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """Return a folder that ``build(folder)`` filled, built by one test worker for all.
+
+    Session fixtures are per worker: under xdist, each of the two would build the same
+    capture (20-30 s, mostly compilation). Here the first worker to ask builds it in the
+    run's shared temporary folder while holding a lock, and the other waits and reuses it.
+    Its users only read it. Without xdist it is an ordinary temporary folder.
+    """
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    from filelock import FileLock
+
+    shared = tmp_path_factory.getbasetemp().parent  # this run's folder, above each worker's
+    folder, done = shared / name, shared / f"{name}.done"
+    with FileLock(str(shared / f"{name}.lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a build cut short by a failure
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def truth_fit_dir(tmp_path_factory):
     """A fit directory holding a tiny synthetic capture's true scene (6 frames at 64²,
     noiseless, our renderer): what ``sunstage fit`` writes, in seconds instead of a fit."""
-    from morphable import load_builtin
-    from sunstage.synth.generate import config_for, synthesize
-    from sunstage.truth_fit import write_truth_fit
 
-    model = load_builtin()
-    root = tmp_path_factory.mktemp("truth_fit")
-    config = config_for(
-        "tiny", renderer="sunstage", frames=6, size=64, texture_size=128,
-        olat=0, other_suns=0, other_skies=0, views=0, noise=0.0,
-    )  # fmt: skip
-    synthesize(config, root / "capture", model=model)
-    return write_truth_fit(root / "capture", root / "fit", model=model)
+    def build(root):
+        from morphable import load_builtin
+        from sunstage.synth.generate import config_for, synthesize
+        from sunstage.truth_fit import write_truth_fit
+
+        model = load_builtin()
+        config = config_for(
+            "tiny", renderer="sunstage", frames=6, size=64, texture_size=128,
+            olat=0, other_suns=0, other_skies=0, views=0, noise=0.0,
+        )  # fmt: skip
+        synthesize(config, root / "capture", model=model)
+        write_truth_fit(root / "capture", root / "fit", model=model)
+
+    return built_once(tmp_path_factory, "truth_fit", build) / "fit"
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -14,5 +14,6 @@ def model():
 
 @pytest.fixture(scope="session")
 def sunny(tmp_path_factory, model):
-    """12 frames at 96² rendered with the fit's own image model (our renderer)."""
-    return synthetic_capture(tmp_path_factory, model, "sunny")
+    """12 frames at 96² rendered with the fit's own image model (our renderer), built once
+    for all test workers."""
+    return synthetic_capture(tmp_path_factory, model, "sunny", shared=True)

@@ -46,11 +46,12 @@ def compilations(caplog):
                 compiled[match.group(1)] += 1
 
 
-def synthetic_capture(tmp_path_factory, model, name, **overrides):
-    """12 frames at 96² rendered with our renderer (the fit's own image model)."""
+def synthetic_capture(tmp_path_factory, model, name, *, shared=False, **overrides):
+    """12 frames at 96² rendered with our renderer (the fit's own image model); ``shared``:
+    built once for every test worker (``tests.conftest.built_once``), to be only read."""
     from sunstage.synth.generate import config_for, synthesize
+    from tests.conftest import built_once
 
-    out = tmp_path_factory.mktemp(name) / "capture"
     config = config_for(
         "tiny",
         renderer="sunstage",
@@ -63,8 +64,15 @@ def synthetic_capture(tmp_path_factory, model, name, **overrides):
         views=0,
         **overrides,
     )
-    synthesize(config, out, model=model)
-    return out
+
+    def build(folder):
+        synthesize(config, folder / "capture", model=model)
+
+    if shared:
+        return built_once(tmp_path_factory, name, build) / "capture"
+    folder = tmp_path_factory.mktemp(name)
+    build(folder)
+    return folder / "capture"
 
 
 def truth_inputs(model, capture_dir, config):

@@ -1,7 +1,7 @@
 """Photometric fit: recovery on its own image model, flags, determinism, resuming, outputs."""
 
-import dataclasses
 import json
+import os
 import subprocess
 import sys
 import time
@@ -116,19 +116,19 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
     from sunstage.truth_fit import write_truth_fit
 
     config_file = tmp_path / "small.toml"
-    # Smaller still than SMALL: this checks resuming and the outputs, not accuracy (two
-    # texture levels, so that there is a level boundary to be killed after).
-    config = dataclasses.replace(
-        SMALL,
-        samples_per_frame=512,
-        texture_size=32,
-        sun_candidates=48,
-        search_samples_per_frame=64,
-        alternations=2,
-        sun_steps=1,
-        sun_levels=1,
-        displacement_steps=4,
-    )
+    # SMALL, as the in-process fits of this module run it: the two runs read those fits'
+    # compilations from the suite's cache (jax_compilation_cache_dir, in tests/conftest.py)
+    # instead of compiling them again, and never write to it (a write of a process being
+    # killed could be left cut short). What is tested is the resuming and the outputs.
+    config = SMALL
+    cache = os.environ.get("SUNSTAGE_TESTS_JAX_CACHE", "off")
+    environment = dict(os.environ)
+    if cache != "off":
+        environment.update(
+            JAX_COMPILATION_CACHE_DIR=cache,
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9",
+            JAX_COMPILATION_CACHE_MAX_SIZE=str(8 << 30),  # the suite's, which locks its files
+        )
     from sunstage.config import FitConfig, to_toml
 
     config_file.write_text(to_toml(FitConfig(photometric=config)))
@@ -145,7 +145,9 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
         "--config",
         str(config_file),
     ]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=environment
+    )
     checkpoint = out / "photometric_checkpoint.npz"
     deadline = time.time() + 600
     try:
@@ -162,7 +164,7 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
         if process.poll() is None:
             process.kill()
     assert (out / "coarse" / "params.npz").exists() and checkpoint.exists()
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=environment)
     assert result.returncode == 0, result.stderr
     assert "reusing" in result.stderr and "resumed after texture level" in result.stderr
     record = json.loads((out / "fit.json").read_text())

@@ -181,7 +181,9 @@ def test_diffuse_frame_mitsuba_matches_ours():
 
     mitsuba = MitsubaHead(model, flat, width=size, height=size)
     # Sun and sky rendered apart (light is linear): the delta sun needs few samples, the
-    # sky many (its noise is the self-occlusion's variance).
+    # sky more (its noise is the self-occlusion's variance). Measured: ours against the two
+    # seeds' mean 37.6 dB with 2048 sky samples per seed (39 s of Mitsuba), 37.5 dB with 512
+    # (9 s), whose seeds differ by 47 dB: the reference's own noise is not what is measured.
     sun_scene = mitsuba.scene(
         "sun", {"sun": sun_emitter(sun_dir, sun_rgb)}, max_depth=2, show_background=False
     )
@@ -189,7 +191,7 @@ def test_diffuse_frame_mitsuba_matches_ours():
 
     def reference_render(seed):
         sun = mitsuba.render(sun_scene, camera, verts, normals, spp=64, seed=seed)
-        return sun + mitsuba.render(sky_scene, camera, verts, normals, spp=2048, seed=seed + 7)
+        return sun + mitsuba.render(sky_scene, camera, verts, normals, spp=512, seed=seed + 7)
 
     reference, again = reference_render(0), reference_render(1)
     scene = sun_scene
@@ -222,6 +224,7 @@ def test_diffuse_frame_mitsuba_matches_ours():
     noise, score = psnr(again, reference), psnr(ours, 0.5 * (reference + again))
     print(f"diffuse frame: ours vs Mitsuba {score:.2f} dB (Mitsuba seed-to-seed {noise:.1f} dB)")
     assert score >= 35.0
+    assert noise >= score + 3.0  # the reference's own noise is well below the difference
 
 
 def test_skin_pixels_see_the_front_of_the_surface():
