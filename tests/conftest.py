@@ -89,7 +89,8 @@ def built_once(tmp_path_factory, name: str, build) -> Path:
 @pytest.fixture(scope="session")
 def truth_fit_dir(tmp_path_factory):
     """A fit directory holding a tiny synthetic capture's true scene (6 frames at 64²,
-    noiseless, our renderer): what ``sunstage fit`` writes, in seconds instead of a fit."""
+    noiseless, our renderer; test frames: 2 OLAT, 1 new sun, 1 HDRI, 2 views): what
+    ``sunstage fit`` writes, in seconds instead of a fit. The capture is beside it."""
 
     def build(root):
         from morphable import load_builtin
@@ -98,8 +99,8 @@ def truth_fit_dir(tmp_path_factory):
 
         model = load_builtin()
         config = config_for(
-            "tiny", renderer="sunstage", frames=6, size=64, texture_size=128,
-            olat=0, other_suns=0, other_skies=0, views=0, noise=0.0,
+            "tiny", renderer="sunstage", frames=6, size=64, texture_size=128, noise=0.0,
+            olat=2, other_suns=1, other_skies=1, views=2,
         )  # fmt: skip
         synthesize(config, root / "capture", model=model)
         write_truth_fit(root / "capture", root / "fit", model=model)

@@ -17,21 +17,10 @@ from sunstage.evaluate import evaluate, image_scores
 
 
 @pytest.fixture(scope="module")
-def truth_fit(tmp_path_factory):
+def truth_fit(truth_fit_dir):
     """A tiny noiseless capture (our renderer) with OLAT, new-sun, HDRI and view test
-    frames, and its true scene written as a fit."""
-    from morphable import load_builtin
-    from sunstage.synth.generate import config_for, synthesize
-    from sunstage.truth_fit import write_truth_fit
-
-    model = load_builtin()
-    root = tmp_path_factory.mktemp("evaluate")
-    config = config_for(
-        "tiny", renderer="sunstage", frames=6, size=64, texture_size=128, noise=0.0,
-        olat=2, other_suns=1, other_skies=1, views=2,
-    )  # fmt: skip
-    synthesize(config, root / "capture", model=model)
-    return root / "capture", write_truth_fit(root / "capture", root / "fit", model=model)
+    frames, and its true scene written as a fit (``tests/conftest.py``)."""
+    return truth_fit_dir.parent / "capture", truth_fit_dir
 
 
 def test_the_true_scene_scores_high_and_its_truth_errors_are_zero(truth_fit, tmp_path):
@@ -125,8 +114,13 @@ def test_scores_are_ssim_and_psnr_in_srgb_inside_the_mask():
         image_scores(target, target, np.zeros((32, 32), bool))
 
 
-def test_a_capture_without_test_frames_is_a_clear_error(truth_fit_dir):
-    capture = truth_fit_dir.parent / "capture"  # made with no test frames
+def test_a_capture_without_test_frames_is_a_clear_error(truth_fit, tmp_path):
+    source, truth_fit_dir = truth_fit
+    capture = tmp_path / "capture"  # the capture with its test frames taken out
+    shutil.copytree(source, capture)
+    transforms = json.loads((capture / "transforms.json").read_text())
+    del transforms["sunstage"]["test_frames"]
+    (capture / "transforms.json").write_text(json.dumps(transforms))
     with pytest.raises(SunstageError, match="no test frames"):
         evaluate(truth_fit_dir, capture)
     result = subprocess.run(

@@ -181,26 +181,18 @@ def test_surface_distance_ignores_true_triangles_away_from_the_region():
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory, model):
-    """A 2-frame, 16-pixel synthetic capture with our renderer and no test frames (~15 s,
-    almost all of it JAX compilation)."""
-    from sunstage.synth.generate import config_for, synthesize
-
-    out = tmp_path_factory.mktemp("metrics") / "capture"
-    config = config_for(
-        "tiny", renderer="sunstage", frames=2, size=16, texture_size=32,
-        olat=0, other_suns=0, other_skies=0, views=0,
-    )  # fmt: skip
-    synthesize(config, out, model=model)
-    return out
+def capture(truth_fit_dir):
+    """The true-scene fit's synthetic capture (6 frames at 64², our renderer, no test
+    frames; ``tests/conftest.py``), which other modules use too."""
+    return truth_fit_dir.parent / "capture"
 
 
 @pytest.mark.slow
 def test_truth_reproduces_each_frames_mesh(capture, model):
     truth = load_truth(capture)
     scene = json.loads((capture / "ground_truth" / "scene.json").read_text())
-    assert truth.frame_index.tolist() == [0, 1]
-    assert truth.head_rotation.shape == (2, 3, 3) and truth.head_translation.shape == (2, 3)
+    assert truth.frame_index.tolist() == list(range(6))
+    assert truth.head_rotation.shape == (6, 3, 3) and truth.head_translation.shape == (6, 3)
     np.testing.assert_allclose(truth.head_scale, 1.0, atol=1e-9)  # the generator's poses
     assert truth.identity.shape == (80,)
     assert truth.offsets.shape == (model.n_vertices, 3)
