@@ -177,9 +177,10 @@ def render_olat(
     budget: int,
     shadow_budget: int,
     shadow_resolution: int,
-) -> tuple[Float[Array, "L H W 3"], Float[Array, "H W"], Array]:
-    """Return ``(images, alpha, overflow)``: one image per light of unit irradiance
-    ``(1, 1, 1)``, no sky. The surface is rasterized once for all of them."""
+) -> tuple[Float[Array, "L H W 3"], Array]:
+    """Return ``(images, overflow)``: one image per light of unit irradiance ``(1, 1, 1)``,
+    no sky. The surface is rasterized once for all of them. (The coverage is the same for
+    every light: :func:`render_lights` gives it, with any light count.)"""
     surface = _surface(assets, camera, verts, budget)
     white = jnp.ones(3, verts.dtype)
 
@@ -196,8 +197,7 @@ def render_olat(
         return _finish(surface, assets, radiance).image, overflow
 
     images, overflow = jax.lax.map(one, directions)
-    alpha = _finish(surface, assets, jnp.zeros_like(surface.normal)).alpha
-    return images, alpha, surface.fragments.overflow | jnp.any(overflow)
+    return images, surface.fragments.overflow | jnp.any(overflow)
 
 
 def _max_shadow_need(verts, faces, directions, *, resolution):
@@ -372,7 +372,7 @@ class FitRenderer:
             count = block.shape[0]
             padded = np.concatenate([block, np.repeat(block[-1:], chunk - count, 0)])
             padded = jnp.asarray(padded)
-            images, _, _ = self._call(
+            images, _ = self._call(
                 _OLAT, camera, verts, padded, lights=padded, resolution=resolution
             )
             yield start, np.asarray(images[:count])
