@@ -15,21 +15,17 @@ import math
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from renderer.antialias import antialias
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.color import linear_to_srgb
-from renderer.geometry import safe_normalize, triangle_neighbors, vertex_normals
-from renderer.interpolate import interpolate
-from renderer.rasterize import rasterize, tile_count
-from renderer.shading import blinn_phong, sh9_irradiance
-from renderer.shadow import bounding_sphere, shadow_map, shadow_tile_count, sun_visibility
+from renderer.shadow import bounding_sphere
 from sunstage.io import write_json, write_png, write_text
+from sunstage.lightstage import composite
+from sunstage.render_fit import FitRenderer
 
 # Linear-RGB albedo per region for the preview (a plausible skin tone, redder lips).
 _REGION_ALBEDO = {
@@ -54,12 +50,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _face_albedo(model) -> np.ndarray:
-    albedo = np.tile(np.array(_REGION_ALBEDO["skin"], np.float32), (model.faces.shape[0], 1))
+def _preview_reflectance(model, size: int):
+    """Return the preview's :class:`~sunstage.photometric.Reflectance`: a UV albedo of
+    plausible colours per region, one Blinn-Phong lobe, no displacement."""
+    from sunstage.photometric import Reflectance
+
+    albedo = np.empty((size, size, 3), np.float32)
+    albedo[:] = _REGION_ALBEDO["skin"]
+    masks = np.asarray(model.region_uv_masks(size))
     for name in ("eyes", "eyebrows", "lips"):
         if name in model.region_names:
-            albedo[np.asarray(model.region(name))] = _REGION_ALBEDO[name]
-    return albedo
+            albedo[masks[list(model.region_names).index(name)]] = _REGION_ALBEDO[name]
+    return Reflectance(
+        jnp.asarray(albedo), jnp.asarray([0.15]), jnp.asarray([25.0]), jnp.zeros((size, size))
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,56 +78,26 @@ def run(args: argparse.Namespace) -> int:
     load_s = time.perf_counter() - start
     verts = model.vertices(jnp.zeros(model.n_identity), jnp.zeros(model.n_expression))
     faces = model.faces
-    neighbors = jnp.asarray(triangle_neighbors(np.asarray(faces)))
-    albedo_faces = jnp.asarray(_face_albedo(model))
     center, _ = bounding_sphere(verts)
-    sun = safe_normalize(jnp.array([0.5, 0.6, 0.62]))
-    sun_rgb = jnp.array([[3.0, 2.9, 2.7]])
-    sky = jnp.zeros((9, 3)).at[0].set(jnp.array([0.35, 0.45, 0.6]) * 3.5449)  # L = c / Y00
+    sun = np.array([[0.5, 0.6, 0.62]]) / np.linalg.norm([0.5, 0.6, 0.62])
+    sun_rgb = np.array([[3.0, 2.9, 2.7]])
+    sky = np.zeros((9, 3))
+    sky[0] = np.array([0.35, 0.45, 0.6]) * 3.5449  # L = c / Y00
+    background = np.array([0.25, 0.3, 0.38])
     size = args.size
     focal = 1.7 * size
     target = center + jnp.array([0.0, 0.02, 0.0])
+    # The renderer of every fit (sunstage.render_fit), on the mean head with region colours.
+    renderer = FitRenderer(model, _preview_reflectance(model, 128), ("skin",))
 
     def camera_at(angle):
         eye = target + 0.45 * jnp.array([math.sin(angle), 0.0, math.cos(angle)])
         c2w = look_at_gl(eye, target, jnp.array([0.0, 1.0, 0.0]))
         return pinhole_from_c2w_gl(c2w, focal, focal, size / 2, size / 2, size, size)
 
-    budget = max(
-        int(tile_count(*camera_at(a).project(verts)[:1], faces, (size, size)))
-        for a in np.linspace(0, 2 * math.pi, args.views, endpoint=False)
-    )
-    budget = int(budget * 1.2) + 256
-    shadow_budget = int(int(shadow_tile_count(verts, faces, sun, resolution=512)) * 1.2) + 256
-
-    @jax.jit
-    def render(camera, verts, sun):
-        pos_h, depth = camera.project(verts)
-        fragments = rasterize(
-            pos_h, depth, faces, camera.resolution, max_tiles=budget, cull_backfaces=True
-        )
-        normal = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
-        points = interpolate(verts, fragments, faces)
-        albedo = albedo_faces[jnp.maximum(fragments.triangle_id, 0)]
-        shadow = shadow_map(
-            verts, faces, sun, resolution=512, neighbors=neighbors, max_tiles=shadow_budget
-        )
-        visibility = sun_visibility(points, shadow)[..., None]
-        diffuse, specular = blinn_phong(
-            albedo,
-            jnp.full(albedo.shape[:2], 0.15),
-            jnp.full(albedo.shape[:2], 25.0),
-            normal,
-            camera.view_directions(points),
-            sun[None, None],
-            sun_rgb[None],
-        )
-        radiance = visibility * (diffuse + specular) + albedo / math.pi * sh9_irradiance(
-            sky, normal
-        )
-        background = jnp.broadcast_to(jnp.array([0.25, 0.3, 0.38]), radiance.shape)
-        image = jnp.where(fragments.mask[..., None], radiance, background)
-        return linear_to_srgb(antialias(image, fragments, pos_h, faces, neighbors))
+    def render(camera):
+        image, alpha = renderer.render(camera, verts, sun, sun_rgb, sky)
+        return linear_to_srgb(composite(image, alpha, background))
 
     out = args.out
     timings = []
@@ -131,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         task = progress.add_task("rendering the turn", total=args.views)
         for index, angle in enumerate(np.linspace(0, 2 * math.pi, args.views, endpoint=False)):
             tick = time.perf_counter()
-            image = np.asarray(jax.block_until_ready(render(camera_at(float(angle)), verts, sun)))
+            image = np.asarray(render(camera_at(float(angle))))
             timings.append(time.perf_counter() - tick)
             write_png(out / "renders" / f"view_{index:02d}.png", image)
             progress.advance(task)
