@@ -31,6 +31,27 @@ TARGETS = {
 }
 
 
+def hdri_scores_by_map(transforms: dict, frames: list[dict]) -> dict[str, float]:
+    """Return the mean aligned PSNR of the HDRI test frames per map (``city``, ``clear``...).
+
+    The generator lights these frames with the shared HDR maps where it finds them and
+    with procedural skies otherwise (``sunstage.synth.sky.builtin_sky_names``), and scores
+    differ by several dB between maps: the HDRI figure compares only between captures of
+    the same maps. ``transforms`` is the capture's ``transforms.json``, ``frames`` the
+    per-frame rows of ``sunstage evaluate``."""
+    map_of = {}
+    for test in transforms["sunstage"]["test_frames"]:
+        env_map = test["lighting"].get("env_map") if isinstance(test["lighting"], dict) else None
+        if env_map:  # test/env_<map>_<index>.exr
+            map_of[test["file_path"]] = pathlib.Path(env_map).stem.removeprefix("env_")
+    scores: dict[str, list[float]] = {}
+    for frame in frames:
+        if frame["group"] == "hdri":
+            name = map_of[frame["file_path"]].rsplit("_", 1)[0]
+            scores.setdefault(name, []).append(frame["psnr_aligned"])
+    return {name: round(float(np.mean(values)), 3) for name, values in sorted(scores.items())}
+
+
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/photometric.json``."""
     import matplotlib
@@ -72,6 +93,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "relight_sun_psnr_aligned": group_mean(("olat", "sun"), "psnr_aligned"),
         "relight_hdri_psnr": group_mean(("hdri",), "psnr"),
         "relight_hdri_psnr_aligned": group_mean(("hdri",), "psnr_aligned"),
+        "relight_hdri_psnr_aligned_by_map": hdri_scores_by_map(
+            json.loads((capture_dir / "transforms.json").read_text()), metrics["frames"]
+        ),
         "view_psnr_aligned": metrics["view"]["psnr_aligned"],
         "groups": groups,
         "normal_error_deg_mean": metrics.get("normal_error_deg"),

@@ -1,6 +1,6 @@
 """The benchmarks' summaries: stability rates, the ablation table, the report page."""
 
-from bench import ablations, report, stability
+from bench import ablations, photometric, report, stability
 
 
 def _run(condition, level, seed, success, flags, nominal=False, capture="c"):
@@ -60,3 +60,22 @@ def test_the_report_names_what_has_not_run(tmp_path):
     assert "| `cached_load_s` | 0.01 |" in page
     assert "*Not run yet:* `python -m bench.run --only stability`" in page
     assert "| total | 5 |" in page
+
+
+def test_hdri_scores_are_grouped_by_the_map_that_lit_each_frame():
+    transforms = {"sunstage": {"test_frames": [
+        {"file_path": "test/relight_olat_00.png", "lighting": {"olat": {"rgb": [1, 1, 1]}}},
+        {"file_path": "test/relight_sun_00.png", "lighting": {"env_map": "test/env_sun_00.exr"}},
+        {"file_path": "test/relight_env_00.png", "lighting": {"env_map": "test/env_city_00.exr"}},
+        {"file_path": "test/relight_env_01.png",
+         "lighting": {"env_map": "test/env_night_sky_01.exr"}},
+        {"file_path": "test/relight_env_02.png", "lighting": {"env_map": "test/env_city_02.exr"}},
+    ]}}  # fmt: skip
+    frames = [
+        {"file_path": "test/relight_olat_00.png", "group": "olat", "psnr_aligned": 30.0},
+        {"file_path": "test/relight_sun_00.png", "group": "sun", "psnr_aligned": 29.0},
+        {"file_path": "test/relight_env_00.png", "group": "hdri", "psnr_aligned": 27.0},
+        {"file_path": "test/relight_env_01.png", "group": "hdri", "psnr_aligned": 20.0},
+        {"file_path": "test/relight_env_02.png", "group": "hdri", "psnr_aligned": 25.0},
+    ]
+    assert photometric.hdri_scores_by_map(transforms, frames) == {"city": 26.0, "night_sky": 20.0}
