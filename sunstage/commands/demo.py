@@ -24,8 +24,6 @@ from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.color import linear_to_srgb
 from renderer.shadow import bounding_sphere
 from sunstage.io import write_json, write_png, write_text
-from sunstage.lightstage import composite
-from sunstage.render_fit import FitRenderer
 
 # Linear-RGB albedo per region for the preview (a plausible skin tone, redder lips).
 _REGION_ALBEDO = {
@@ -70,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     from morphable import load_builtin
     from sunstage.config import load_config
+    from sunstage.lightstage import composite
+    from sunstage.render_fit import FitRenderer  # not at import: every command builds the parser
 
     config = load_config(args.config)
     start = time.perf_counter()
