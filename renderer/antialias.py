@@ -399,12 +399,10 @@ def _crosses_squarely(edge_fn, axis):
     or an array of them) handle the edge ``edge_fn`` (coefficient planes): a nearly vertical
     edge is crossed most squarely by a horizontal pair (ties go to horizontal pairs)."""
     # The edge function's pixel-space gradient (C_x, C_y) is the edge's normal.
-    if isinstance(axis, int):
-        across, along = jnp.abs(edge_fn[1 - axis]), jnp.abs(edge_fn[axis])
-        return across > along if axis == 0 else across >= along
-    rows = axis == 0
     c_x, c_y = jnp.abs(edge_fn[0]), jnp.abs(edge_fn[1])
-    return jnp.where(rows, c_y > c_x, c_x >= c_y)
+    if isinstance(axis, int):
+        return c_y > c_x if axis == 0 else c_x >= c_y
+    return jnp.where(axis == 0, c_y > c_x, c_x >= c_y)
 
 
 def _pair_blend(edge, centres, active, a_occludes, a, b):
