@@ -9,16 +9,22 @@ from renderer.interpolate import interpolate, sample_texture, surface_normals
 from tests.renderer.reference import jit_rasterize
 
 
+def _one_triangle_fragments(verts, fx, cx, size):
+    """Rasterize one triangle ``verts`` (camera space) through a pinhole at the origin
+    (focal ``fx``, principal point ``(cx, cx)``): ``(faces, fragments)``."""
+    pos_h = jnp.stack(
+        [fx * verts[:, 0] + cx * verts[:, 2], fx * verts[:, 1] + cx * verts[:, 2], verts[:, 2]], -1
+    )
+    faces = jnp.array([[0, 1, 2]], jnp.int32)
+    return faces, jit_rasterize(pos_h, verts[:, 2], faces, (size, size))
+
+
 def test_interpolating_positions_gives_points_on_the_triangle():
     # A plane z = 2 seen by a pinhole camera: perspective-correct interpolation of the
     # camera-space positions must give the exact ray-plane intersection at each pixel.
     fx, cx, size = 30.0, 16.0, 32
     verts = jnp.array([[-2.0, -2.0, 2.0], [3.0, -2.0, 2.5], [-2.0, 3.0, 1.5]])
-    pos_h = jnp.stack(
-        [fx * verts[:, 0] + cx * verts[:, 2], fx * verts[:, 1] + cx * verts[:, 2], verts[:, 2]], -1
-    )
-    faces = jnp.array([[0, 1, 2]], jnp.int32)
-    fragments = jit_rasterize(pos_h, verts[:, 2], faces, (size, size))
+    faces, fragments = _one_triangle_fragments(verts, fx, cx, size)
     points = np.asarray(interpolate(verts, fragments, faces))
     mask = np.asarray(fragments.mask)
     assert mask.mean() > 0.3
@@ -39,12 +45,8 @@ def test_surface_normals_of_a_plane_with_and_without_a_displacement_slope():
     # (0, 5, 0). A displacement rising by a per unit u tilts the normal n to n - (a / 5) x.
     fx, cx, size = 30.0, 16.0, 32
     verts = jnp.array([[-2.0, -2.0, 2.0], [3.0, -2.0, 2.0], [-2.0, 3.0, 2.0]])
-    pos_h = jnp.stack(
-        [fx * verts[:, 0] + cx * verts[:, 2], fx * verts[:, 1] + cx * verts[:, 2], verts[:, 2]], -1
-    )
-    faces = jnp.array([[0, 1, 2]], jnp.int32)
+    faces, fragments = _one_triangle_fragments(verts, fx, cx, size)
     uvs = (verts[:, :2] + 2.0) / 5.0
-    fragments = jit_rasterize(pos_h, verts[:, 2], faces, (size, size))
     mask = np.asarray(fragments.mask)
     flat, uv = (np.asarray(a) for a in surface_normals(verts, faces, uvs, faces, fragments))
     n = flat[mask][0]
