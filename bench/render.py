@@ -74,18 +74,13 @@ def make_camera(resolution: int):
     return pinhole_from_c2w_gl(c2w, fx, fx, resolution / 2, resolution / 2, resolution, resolution)
 
 
-def _budget(pos_h, faces, resolution, front_only: bool) -> int:
-    """Return a static tile budget: the exact count (front faces only if culled) + 10%."""
+def _budget(pos_h, faces, resolution) -> int:
+    """Return a static tile budget: the exact count of the culled rasterization + 10%."""
     import jax.numpy as jnp
-    import numpy as np
 
     from renderer.rasterize import tile_count
 
-    if front_only:
-        tri = np.asarray(pos_h)[np.asarray(faces)]
-        det = np.einsum("fi,fi->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
-        faces = np.asarray(faces)[det < 0]  # the rasterizer's culling test
-    count = int(tile_count(pos_h, jnp.asarray(faces), resolution))
+    count = int(tile_count(pos_h, jnp.asarray(faces), resolution, cull_backfaces=True))
     return int(1.1 * count) + 256
 
 
@@ -199,8 +194,8 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     light = light_camera(sun_dir / jnp.linalg.norm(sun_dir), jnp.asarray(center), radius, 256)
     light_pos_h, _ = light.project(verts)
     budgets = {
-        "budget": _budget(pos_h, faces_np, camera.resolution, front_only=True),
-        "shadow_budget": _budget(light_pos_h, faces_np, light.resolution, front_only=True),
+        "budget": _budget(pos_h, faces_np, camera.resolution),
+        "shadow_budget": _budget(light_pos_h, faces_np, light.resolution),
     }
     args = (
         verts,

@@ -164,11 +164,37 @@ def tile_count(
     *,
     tile: int = 4,
     near: float = 1e-4,
+    cull_backfaces: bool = False,
 ) -> Int[Array, ""]:
-    """Return the number of tile slots ``rasterize`` needs for this view (a scalar)."""
-    tri_h = jnp.asarray(pos_h)[jnp.asarray(faces)]
-    counts, *_ = _tiles_per_triangle(tri_h, resolution[0], resolution[1], tile, near)
+    """Return the number of tile slots ``rasterize`` needs for this view (a scalar).
+
+    Pass the ``cull_backfaces`` the rasterizer will use: culling drops about half the
+    triangles of a closed mesh, and their tiles are slots the rasterizer need not evaluate.
+    """
+    faces = jnp.asarray(faces, dtype=jnp.int32)
+    tri_h = jnp.asarray(pos_h)[faces]
+    counts, *_ = _slot_counts(tri_h, faces, resolution[0], resolution[1], tile, near,
+                              cull_backfaces)  # fmt: skip
     return jnp.sum(counts)
+
+
+def _slot_counts(tri_h, faces, height, width, tile, near, cull_backfaces):
+    """Return ``(counts, tiles_x, first, edges)`` for the triangles the rasterizer draws.
+
+    ``counts`` is each triangle's number of tiles, 0 for triangles not drawn (degenerate,
+    non-finite, or culled); ``edges`` are the edge functions oriented positive inside. The
+    rasterizer and :func:`tile_count` both take their counts from here, so a budget from
+    :func:`tile_count` is exactly what the rasterizer uses.
+    """
+    edges = _edge_functions(tri_h, faces)
+    det = dot(tri_h[:, 0], edges[:, 0])
+    usable = (det != 0) & jnp.isfinite(det)
+    if cull_backfaces:
+        # det(M) < 0 exactly when the outward normal faces the camera (package docstring).
+        usable &= det < 0
+    counts, tiles_x, first = _tiles_per_triangle(tri_h, height, width, tile, near)
+    # Orient every edge function so that "inside" is positive, whatever the winding.
+    return jnp.where(usable, counts, 0), tiles_x, first, edges * jnp.sign(det)[:, None, None]
 
 
 def _tiles_per_triangle(tri_h, height, width, tile, near):
@@ -193,17 +219,11 @@ def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cu
     """Return ``(triangle_id (H, W), overflow)`` by a two-pass scatter z-buffer."""
     tri_h = pos_h[faces]
     tri_depth = depth[faces]
-    edges = _edge_functions(tri_h, faces)
-    det = dot(tri_h[:, 0], edges[:, 0])
-    usable = (det != 0) & jnp.isfinite(det) & jnp.all(jnp.isfinite(tri_depth), axis=1)
-    if cull_backfaces:
-        # det(M) < 0 exactly when the outward normal faces the camera (package docstring).
-        usable &= det < 0
-    # Orient every edge function so that "inside" is positive, whatever the winding.
-    edges = edges * jnp.sign(det)[:, None, None]
-
-    counts, tiles_x, first = _tiles_per_triangle(tri_h, height, width, tile, near)
-    counts = jnp.where(usable, counts, 0)
+    counts, tiles_x, first, edges = _slot_counts(tri_h, faces, height, width, tile, near,
+                                                 cull_backfaces)  # fmt: skip
+    # A triangle with a non-finite depth is not drawn either (tile_count, which has no
+    # depths, counts it: a bound that is at worst a little high).
+    counts = jnp.where(jnp.all(jnp.isfinite(tri_depth), axis=1), counts, 0)
     ends = jnp.cumsum(counts)
     total = ends[-1]
     if max_tiles is None:
@@ -252,14 +272,7 @@ def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cu
     inside = (e0 >= 0) & (e1 >= 0) & (e2 >= 0) & (total_value > 0)
     in_front = w_numerator > near * total_value
     z_hit = z_numerator / jnp.where(inside, total_value, 1.0)
-    covered = (
-        inside
-        & in_front
-        & (slot < total)[:, None, None]
-        & usable[tri][:, None, None]
-        & (cols < width)
-        & (rows < height)
-    )
+    covered = inside & in_front & (slot < total)[:, None, None] & (cols < width) & (rows < height)
     pixel = jnp.where(covered, rows * width + cols, height * width).reshape(-1)
     z_hit = z_hit.reshape(-1)
     zbuffer = jnp.full((height * width,), jnp.inf, pos_h.dtype).at[pixel].min(z_hit, mode="drop")

@@ -184,11 +184,13 @@ def shadow_tile_count(
     center: Float[Array, " 3"] | None = None,
     radius: float | Float[Array, ""] | None = None,
     tile: int = 4,
+    cull_backfaces: bool = False,
 ) -> Int[Array, ""]:
     """Return the rasterizer tile slots :func:`shadow_map` needs with the same arguments
-    (pass it, plus a margin, as ``max_tiles`` under ``jax.jit``). It counts every triangle,
-    so it is an upper bound when ``shadow_map`` culls back faces."""
+    (pass it, plus a margin, as ``max_tiles`` under ``jax.jit``). Pass the same
+    ``cull_backfaces`` as to :func:`shadow_map`: a closed mesh's culled map needs about half
+    the slots."""
     center, radius = _framing(verts, center, radius)
     size = resolution * supersample
     pos_h, _ = light_camera(light_dir, center, radius, size).project(verts)
-    return tile_count(pos_h, faces, (size, size), tile=tile)
+    return tile_count(pos_h, faces, (size, size), tile=tile, cull_backfaces=cull_backfaces)

@@ -746,7 +746,7 @@ def _max_tile_need(frames_flat, face_flat, cameras, model):
     def need(frame, camera):
         camera = with_focal(camera, _unflat_camera(face_flat))
         pos_h, _ = camera.project(_posed_vertices(model, _unflat_face(face_flat), frame))
-        return tile_count(pos_h, model.faces, camera.resolution)
+        return tile_count(pos_h, model.faces, camera.resolution, cull_backfaces=True)
 
     return jnp.max(jax.vmap(need)(frames_flat, cameras))
 

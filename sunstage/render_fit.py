@@ -201,7 +201,9 @@ def render_olat(
 
 
 def _max_shadow_need(verts, faces, directions, *, resolution):
-    need = jax.vmap(lambda d: shadow_tile_count(verts, faces, d, resolution=resolution))
+    need = jax.vmap(
+        lambda d: shadow_tile_count(verts, faces, d, resolution=resolution, cull_backfaces=True)
+    )
     return jnp.max(need(directions))
 
 
@@ -290,7 +292,7 @@ class FitRenderer:
         # the shadow budget is sized for lights from anywhere the first time (see
         # BUDGET_DIRECTIONS).
         pos_h, _ = camera.project(verts)
-        need = int(tile_count(pos_h, self.assets.faces, camera.resolution))
+        need = int(tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True))
         self._budget = max(self._budget, _rounded_budget(need))
         shadow_need = 0
         if directions.shape[0]:
@@ -381,7 +383,8 @@ class FitRenderer:
         """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""
         verts = jnp.asarray(verts, jnp.float32)
         pos_h, _ = camera.project(verts)
-        budget = _rounded_budget(int(tile_count(pos_h, self.assets.faces, camera.resolution)))
+        need = tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True)
+        budget = _rounded_budget(int(need))
         normal, overflow = _NORMALS(self.assets, camera, verts, budget=budget)
         assert not bool(overflow)
         return np.asarray(normal)

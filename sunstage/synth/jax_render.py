@@ -164,6 +164,8 @@ class JaxHead:
     def _budgets(self, camera, verts, sun_dir=None) -> tuple[int, int]:
         faces = self.assets.faces
         pos_h, _ = camera.project(jnp.asarray(verts))
+        # Every triangle: the G-buffer rasterizes once more without culling, with this
+        # budget, to find pixels whose first hit is a back face.
         need = int(tile_count(pos_h, faces, camera.resolution))
         if need > self.max_tiles:
             self.max_tiles = int(need * 1.3) + 256
@@ -171,7 +173,7 @@ class JaxHead:
             shadow_need = int(
                 shadow_tile_count(
                     jnp.asarray(verts), faces, jnp.asarray(sun_dir, jnp.float32),
-                    resolution=SHADOW_RESOLUTION,
+                    resolution=SHADOW_RESOLUTION, cull_backfaces=True,
                 )
             )  # fmt: skip
             if shadow_need > self.shadow_tiles:

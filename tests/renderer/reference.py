@@ -74,6 +74,7 @@ def jit_rasterize(pos_h, depth, faces, resolution, **options):
     from renderer.rasterize import rasterize, tile_count
 
     tile = options.get("tile", 4)
-    slots = int(tile_count(pos_h, faces, resolution, tile=tile, near=options.get("near", 1e-4)))
-    options = {**options, "max_tiles": max(slots, 1)}
+    slots = tile_count(pos_h, faces, resolution, tile=tile, near=options.get("near", 1e-4),
+                       cull_backfaces=options.get("cull_backfaces", False))  # fmt: skip
+    options = {**options, "max_tiles": max(int(slots), 1)}
     return jax.jit(lambda p, d, f: rasterize(p, d, f, resolution, **options))(pos_h, depth, faces)

@@ -177,6 +177,26 @@ def test_overflow_is_reported_under_jit():
         jax.jit(lambda p, d: rasterize(p, d, faces, camera.resolution).depth)(pos_h, depth)
 
 
+def test_culled_tile_count_is_what_the_culled_rasterizer_uses():
+    """With ``cull_backfaces`` the count leaves out the far side's tiles, and is still enough."""
+    verts, faces = _head_mesh(32)
+    camera = _camera(128)
+    pos_h, depth = camera.project(verts)
+    every = int(tile_count(pos_h, faces, camera.resolution))
+    culled = int(tile_count(pos_h, faces, camera.resolution, cull_backfaces=True))
+    assert culled < 0.6 * every  # a closed mesh shows about half its triangles
+    run = jax.jit(
+        lambda p, d, slots: rasterize(
+            p, d, faces, camera.resolution, max_tiles=slots, cull_backfaces=True
+        ),
+        static_argnums=2,
+    )
+    exact, generous = run(pos_h, depth, culled), run(pos_h, depth, every)
+    assert not bool(exact.overflow)
+    np.testing.assert_array_equal(np.asarray(exact.triangle_id), np.asarray(generous.triangle_id))
+    assert bool(run(pos_h, depth, culled // 2).overflow)
+
+
 def test_barycentric_gradients_match_finite_differences():
     """Interior pixels: barycentrics and depth are smooth functions of the vertices."""
     rng = np.random.default_rng(3)
