@@ -233,7 +233,8 @@ def gather_samples(
 
     budget = 0
     for i, camera in enumerate(cameras):
-        need = int(tile_count(camera.project(jnp.asarray(verts[i]))[0], faces, camera.resolution))
+        pos_h = camera.project(jnp.asarray(verts[i]))[0]
+        need = int(tile_count(pos_h, faces, camera.resolution, cull_backfaces=True))
         budget = max(budget, int(need * 1.2) + 256)
     for i, camera in enumerate(cameras):
         if not np.all(np.isfinite(images[i])):
@@ -636,16 +637,27 @@ def _direction_covariance(samples, normal, albedo_px, lighting, k_s_px, shinines
 @eqx.filter_jit
 def _visibility(verts, faces, points, light_dir, max_tiles: int, resolution: int,
                 sharpness: float, bias: float, hard: bool):  # fmt: skip
-    """Return ``(N, M)`` sun visibility of every frame's samples (a shadow map per frame)."""
+    """Return ``(visibility (N, M), overflow)``: the sun visibility of every frame's samples
+    (a shadow map per frame), and whether any frame's map overflowed ``max_tiles``."""
 
     def one(item):
         frame_verts, frame_points = item
         shadow = shadow_map(frame_verts, faces, light_dir, resolution=resolution,
                             cull_backfaces=True, max_tiles=max_tiles)  # fmt: skip
-        return sun_visibility(frame_points, shadow, sharpness=sharpness, bias=bias,
-                              mode="hard" if hard else "soft")  # fmt: skip
+        visibility = sun_visibility(frame_points, shadow, sharpness=sharpness, bias=bias,
+                                    mode="hard" if hard else "soft")  # fmt: skip
+        return visibility, shadow.overflow
 
-    return jax.lax.map(one, (verts, points))
+    visibility, overflow = jax.lax.map(one, (verts, points))
+    return visibility, jnp.any(overflow)
+
+
+@functools.partial(jax.jit, static_argnames="resolution")
+def _max_shadow_need(verts, faces, light_dir, resolution: int):
+    """Return the most tile slots any frame's culled shadow map toward ``light_dir`` needs."""
+    need = jax.vmap(lambda v: shadow_tile_count(v, faces, light_dir, resolution=resolution,
+                                                cull_backfaces=True))  # fmt: skip
+    return jnp.max(need(verts))
 
 
 class _Shadows:
@@ -657,27 +669,39 @@ class _Shadows:
         self.points = points
         self.config = config
         self.budget = 0
+        # The last direction's visibility: once the sun is fixed (texture levels past
+        # sun_levels), every alternation asks for the same shadows again.
+        self._last: tuple[bytes, Array] | None = None
 
-    def ensure_budget(self, light_dir) -> None:
-        """Grow the rasterizer's tile budget to what the shadow maps toward ``light_dir``
-        need (sampled on eight frames, with a 20% margin)."""
-        need = max(
-            int(shadow_tile_count(self.verts[i], self.faces, light_dir,
-                                  resolution=self.config.shadow_resolution))
-            for i in range(0, self.verts.shape[0], max(1, self.verts.shape[0] // 8))
-        )  # fmt: skip
-        if need > self.budget:
-            self.budget = int(need * 1.2) + 256
+    def ensure_budget(self, light_dir, frames=slice(None)) -> None:
+        """Grow the tile budget to what the shadow maps of ``frames`` (all by default)
+        toward ``light_dir`` need, with a 20% margin so that the sun's steps rarely outgrow
+        it (each new budget compiles the shadow pass again)."""
+        need = int(_max_shadow_need(self.verts[frames], self.faces, light_dir,
+                                    self.config.shadow_resolution))  # fmt: skip
+        self.budget = max(self.budget, int(need * 1.2) + 256)
 
     def __call__(self, light_dir) -> Array:
         if self.config.shadows == "off":
             return jnp.ones(self.points.shape[:2])
-        self.ensure_budget(light_dir)
-        return _visibility(
-            self.verts, self.faces, self.points, light_dir, self.budget,
-            self.config.shadow_resolution, self.config.shadow_sharpness,
-            self.config.shadow_bias, self.config.shadows == "hard",
-        )  # fmt: skip
+        key = np.asarray(light_dir, np.float32).tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        if self.budget == 0:  # a first guess from eight frames; an overflow corrects it
+            self.ensure_budget(light_dir, slice(None, None, max(1, self.verts.shape[0] // 8)))
+        while True:
+            visibility, overflow = _visibility(
+                self.verts, self.faces, self.points, light_dir, self.budget,
+                self.config.shadow_resolution, self.config.shadow_sharpness,
+                self.config.shadow_bias, self.config.shadows == "hard",
+            )  # fmt: skip
+            if not bool(overflow):
+                self._last = (key, visibility)
+                return visibility
+            previous = self.budget
+            self.ensure_budget(light_dir)  # every frame's need: enough by construction
+            if self.budget == previous:
+                raise PhotometricError("shadow map tile budget overflow (a bug)")
 
 
 # ---------------------------------------------------------------------------------------

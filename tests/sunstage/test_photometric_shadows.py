@@ -1,0 +1,57 @@
+"""The photometric fit's per-frame shadows: a tile budget that grows when a frame needs more,
+and no second shadow pass for a direction already computed."""
+
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from sunstage import photometric
+from sunstage.config import PhotometricConfig
+
+
+def _frames():
+    """Two frames of a ball beside a smaller ball, and points on the big ball's surface."""
+    big = trimesh.creation.icosphere(subdivisions=3, radius=0.08)
+    small = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+    small.apply_translation([0.0, 0.1, 0.03])
+    mesh = trimesh.util.concatenate([big, small])
+    verts = np.asarray(mesh.vertices, np.float32)
+    frames = np.stack([verts, verts + np.float32([0.01, 0.0, 0.0])])
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2, 256, 3))
+    points = 0.0801 * points / np.linalg.norm(points, axis=-1, keepdims=True)
+    points = points + (frames[:, :1] - verts[:1])  # the second frame's ball moved too
+    return frames, np.asarray(mesh.faces, np.int32), jnp.asarray(points, jnp.float32)
+
+
+def test_a_budget_too_small_for_a_frame_grows_and_gives_the_same_shadows():
+    verts, faces, points = _frames()
+    config = PhotometricConfig(shadow_resolution=64)
+    sun = jnp.asarray([0.0, 0.8, 0.6])
+    reference = photometric._Shadows(verts, faces, points, config)(sun)
+    shadows = photometric._Shadows(verts, faces, points, config)
+    shadows.budget = 256  # far short of a 64² map of ~1,400 triangles
+    visibility = shadows(sun)
+    assert shadows.budget > 256
+    np.testing.assert_array_equal(np.asarray(visibility), np.asarray(reference))
+    # Some samples are shadowed by the small ball and some are lit: the maps were drawn.
+    assert float(jnp.min(visibility)) < 0.5 < float(jnp.max(visibility))
+
+
+def test_the_same_direction_is_not_shadowed_twice(monkeypatch):
+    verts, faces, points = _frames()
+    shadows = photometric._Shadows(verts, faces, points, PhotometricConfig(shadow_resolution=64))
+    calls = []
+    visibility = photometric._visibility
+
+    def counted(*args):
+        calls.append(args[3])
+        return visibility(*args)
+
+    monkeypatch.setattr(photometric, "_visibility", counted)
+    sun = jnp.asarray([0.0, 0.8, 0.6])
+    first = shadows(sun)
+    assert shadows(jnp.asarray([0.0, 0.8, 0.6])) is first
+    assert len(calls) == 1
+    other = shadows(jnp.asarray([0.1, 0.8, 0.6]))
+    assert len(calls) == 2 and not np.array_equal(np.asarray(other), np.asarray(first))
