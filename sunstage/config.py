@@ -228,6 +228,9 @@ class PhotometricConfig:
     select_samples: int = 1024
     select_texture_size: int = 64
     select_alternations: int = 3
+    # The candidates' shadow maps (at most shadow_resolution): the options rank the same
+    # with coarser shadows, which were 65% of a candidate's time at 256.
+    select_shadow_resolution: int = 128
     select_margin_db: float = 0.1
 
     def __post_init__(self):
@@ -265,6 +268,8 @@ class PhotometricConfig:
             raise ConfigError(
                 "photometric.select_samples >= 64, select_alternations >= 1, margin >= 0"
             )
+        if self.select_shadow_resolution < 32:
+            raise ConfigError("photometric.select_shadow_resolution must be >= 32")
         if self.select_texture_size not in (16, 32, 64, 128, 256):
             raise ConfigError("photometric.select_texture_size must be 16, 32, 64, 128 or 256")
 

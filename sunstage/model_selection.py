@@ -8,9 +8,9 @@ held-out frame with its own exposure. A richer alternative (a later value in
 equal size (``specular_model``) take the better score.
 
 The reduced problem keeps every frame but ``select_samples`` samples per frame, one texture
-level of ``select_texture_size`` texels and ``select_alternations`` alternations: about a
-tenth of a full fit each, enough to rank the alternatives (measured in
-``bench/photometric.py``), not to fit them.
+level of ``select_texture_size`` texels, ``select_alternations`` alternations and shadow
+maps of ``select_shadow_resolution`` texels: about a tenth of a full fit each, enough to
+rank the alternatives (measured in ``bench/photometric.py``), not to fit them.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ def _reduced(inputs, config: PhotometricConfig):
         sun_candidates=min(config.sun_candidates, 96),
         search_samples_per_frame=min(config.search_samples_per_frame, 64),
         displacement_steps=min(config.displacement_steps, 30),
+        shadow_resolution=min(config.shadow_resolution, config.select_shadow_resolution),
     )  # fmt: skip
     return small, reduced
 
@@ -120,6 +121,7 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
             "samples_per_frame": small.samples.weight.shape[1],
             "texture_size": reduced.texture_size,
             "alternations": reduced.alternations,
+            "shadow_resolution": reduced.shadow_resolution,
         },
         "seconds": round(time.perf_counter() - start, 2),
         "fingerprint": fingerprint,

@@ -28,10 +28,11 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
         ("global", False): 25.0, ("region", False): 25.05,  # region wins by less than 0.1
         ("global", True): 26.0, ("region", True): 26.5,
     }  # fmt: skip
-    seen = []
+    seen, shadow_sizes = [], set()
 
     def fake_fit(inputs, faces, config, scores_only=False):
         seen.append((config.specular, config.exposure))
+        shadow_sizes.add(config.shadow_resolution)
         psnr = table[(config.specular, config.exposure)]
         return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": psnr})
 
@@ -48,6 +49,7 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
     assert record["heldout_sample_psnr"]["exposure"] == {"false": 25.0, "true": 26.0}
     # Every candidate runs on the reduced problem.
     assert record["reduced"]["samples_per_frame"] == 128 and record["reduced"]["texture_size"] == 64
+    assert shadow_sizes == {128} and record["reduced"]["shadow_resolution"] == 128
     # A second call with the same inputs reads the record: no fit runs.
     seen.clear()
     again, _ = model_selection.select_model(
