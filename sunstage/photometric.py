@@ -186,6 +186,12 @@ def neutral_vertices(model, params: CoarseParams) -> np.ndarray:
 
 
 @eqx.filter_jit
+def _tile_need(verts, faces, camera):
+    # Jitted: op by op, the count's few hundred small operations took ~20 ms per frame.
+    return tile_count(camera.project(verts)[0], faces, camera.resolution, cull_backfaces=True)
+
+
+@eqx.filter_jit
 def _raster_one(verts, faces, camera, max_tiles: int):
     pos_h, depth = camera.project(verts)
     fragments = rasterize(
@@ -231,11 +237,9 @@ def gather_samples(
     fields = {k: [] for k in ("color", "uv", "normal", "dp_du", "dp_dv", "view", "points")}
     region, weight = [], []
 
-    budget = 0
-    for i, camera in enumerate(cameras):
-        pos_h = camera.project(jnp.asarray(verts[i]))[0]
-        need = int(tile_count(pos_h, faces, camera.resolution, cull_backfaces=True))
-        budget = max(budget, int(need * 1.2) + 256)
+    need = max(int(_tile_need(jnp.asarray(verts[i]), faces, camera))
+               for i, camera in enumerate(cameras))  # fmt: skip
+    budget = int(need * 1.2) + 256
     for i, camera in enumerate(cameras):
         if not np.all(np.isfinite(images[i])):
             raise PhotometricError(
