@@ -114,15 +114,23 @@ def displaced_normals(
     so that mirrored UV islands keep outward normals. Zero displacement gradient gives
     back ``normal`` exactly (up to normalisation) wherever the tangent frame is valid.
     """
-    n = safe_normalize(normal)
-    tangent_u = dp_du + displacement_grad[..., 0:1] * n
-    tangent_v = dp_dv + displacement_grad[..., 1:2] * n
-    perturbed = jnp.cross(tangent_u, tangent_v)
-    side = dot(perturbed, n)[..., None]
-    perturbed = jnp.where(side < 0, -perturbed, perturbed)
+    # On planes (see :func:`planes`): the reverse pass of the (..., 1) * (..., 3) version
+    # was a dozen image-sized pads and unfused reductions, most of a displacement step.
+    n = normalize_planes(planes(normal))
+    g_u, g_v = planes(displacement_grad)
+    tangent_u = [a + g_u * b for a, b in zip(planes(dp_du), n, strict=True)]
+    tangent_v = [a + g_v * b for a, b in zip(planes(dp_dv), n, strict=True)]
+    perturbed = [
+        tangent_u[(k + 1) % 3] * tangent_v[(k + 2) % 3]
+        - tangent_u[(k + 2) % 3] * tangent_v[(k + 1) % 3]
+        for k in range(3)
+    ]
+    side = sum(p * b for p, b in zip(perturbed, n, strict=True))
+    perturbed = [jnp.where(side < 0, -p, p) for p in perturbed]
     # Where the UV frame is degenerate, fall back to the base normal.
-    valid = dot(perturbed, perturbed)[..., None] > _TINY
-    return jnp.where(valid, safe_normalize(perturbed), n)
+    valid = sum(p * p for p in perturbed) > _TINY
+    unit = normalize_planes(perturbed)
+    return jnp.stack([jnp.where(valid, u, b) for u, b in zip(unit, n, strict=True)], axis=-1)
 
 
 def triangle_neighbors(faces: np.ndarray) -> np.ndarray:

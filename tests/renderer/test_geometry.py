@@ -76,6 +76,36 @@ def test_displaced_normals_match_the_analytic_surface():
     np.testing.assert_allclose(np.asarray(flat), np.asarray(n), atol=1e-6)
 
 
+def test_displaced_normals_gradients_match_finite_differences():
+    """Through the base normal, the tangents and the displacement gradient, with mirrored
+    UV frames (the side flip) among the samples."""
+    import jax
+
+    rng = np.random.default_rng(1)
+    count = 64
+    dp_du = rng.normal(size=(count, 3)) * 0.1
+    dp_dv = rng.normal(size=(count, 3)) * 0.1
+    # Base normals near the frames' own, so that no small step flips a sample's side.
+    normal = np.cross(dp_du, dp_dv) * 30 + rng.normal(size=(count, 3)) * 0.1
+    dp_dv[::2] *= -1  # mirrored UV islands
+    grad = rng.normal(size=(count, 2)) * 0.05
+    weights = jnp.asarray(rng.normal(size=(count, 3)), jnp.float32)
+    inputs = [jnp.asarray(x, jnp.float32) for x in (normal, dp_du, dp_dv, grad)]
+
+    def loss(*args):
+        return jnp.sum(displaced_normals(*args) * weights)
+
+    analytic = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*inputs)
+    step = 1e-3
+    for k, (value, derivative) in enumerate(zip(inputs, analytic, strict=True)):
+        direction = jnp.asarray(rng.normal(size=value.shape), jnp.float32)
+        moved = [list(inputs), list(inputs)]
+        moved[0][k], moved[1][k] = value + step * direction, value - step * direction
+        numeric = (loss(*moved[0]) - loss(*moved[1])) / (2 * step)
+        expected = float(jnp.sum(derivative * direction))
+        assert abs(float(numeric) - expected) <= 2e-2 * abs(expected) + 1e-2, k
+
+
 def test_safe_normalize_is_finite_at_zero():
     import jax
 
