@@ -83,8 +83,9 @@ def reflectance_of(params: PaperParams, specular_model: str) -> Reflectance:
 
 def _loss(params: PaperParams, samples, verts, faces, weight, config: PhotometricConfig,
           max_tiles: int):  # fmt: skip
-    """The robust photometric cost per sample plus the displacement regularisers, with the
-    soft shadows of the current sun (differentiable in its direction)."""
+    """Return ``(cost, overflow)``: the robust photometric cost per sample plus the
+    displacement regularisers, with the soft shadows of the current sun (differentiable in
+    its direction), and whether any frame's shadow map overflowed ``max_tiles``."""
     lighting = lighting_of(params)
 
     def frame_visibility(item):
@@ -92,14 +93,17 @@ def _loss(params: PaperParams, samples, verts, faces, weight, config: Photometri
         shadow = shadow_map(frame_verts, faces, lighting.sun_direction,
                             resolution=config.shadow_resolution, cull_backfaces=True,
                             max_tiles=max_tiles)  # fmt: skip
-        return sun_visibility(frame_points, shadow, sharpness=config.shadow_sharpness,
-                              bias=config.shadow_bias,
-                              mode="hard" if config.shadows == "hard" else "soft")  # fmt: skip
+        mode = "hard" if config.shadows == "hard" else "soft"
+        visibility = sun_visibility(frame_points, shadow, sharpness=config.shadow_sharpness,
+                                    bias=config.shadow_bias, mode=mode)  # fmt: skip
+        return visibility, shadow.overflow
 
+    overflow = jnp.zeros((), bool)
     if config.shadows == "off":
         visibility = jnp.ones(weight.shape)
     else:
-        visibility = jax.lax.map(frame_visibility, (verts, samples.points))
+        visibility, overflows = jax.lax.map(frame_visibility, (verts, samples.points))
+        overflow = jnp.any(overflows)
     displacement = params.displacement_mm * 1e-3
     normal = shading_normals(samples, displacement)
     albedo_px = sample_texture(params.albedo, samples.uv)
@@ -115,14 +119,16 @@ def _loss(params: PaperParams, samples, verts, faces, weight, config: Photometri
     lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
     regulariser = (config.displacement_smoothness * jnp.mean(lap * lap)
                    + config.displacement_magnitude * jnp.mean(d * d))  # fmt: skip
-    return data + regulariser
+    return data + regulariser, overflow
 
 
 @eqx.filter_jit
 def _epoch(params, state, rates, samples, verts, faces, weight, train, config, max_tiles: int):
-    """Return ``(params, state, loss)`` after one full-batch Adam step."""
-    loss, grad = eqx.filter_value_and_grad(_loss)(params, samples, verts, faces, weight, config,
-                                                  max_tiles)  # fmt: skip
+    """Return ``(params, state, loss, overflow)`` after one full-batch Adam step; with
+    ``overflow`` (a shadow map outgrew ``max_tiles``) the step is not to be kept."""
+    (loss, overflow), grad = eqx.filter_value_and_grad(_loss, has_aux=True)(
+        params, samples, verts, faces, weight, config, max_tiles
+    )
     direction, state = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8).update(grad, state)
     params = jax.tree.map(lambda x, d, rate: x - rate * d, params, direction, rates)
     # Projections: albedo and k_s stay physical; exposures keep a geometric mean of 1 over
@@ -134,7 +140,7 @@ def _epoch(params, state, rates, samples, verts, faces, weight, train, config, m
         params,
         (jnp.clip(params.albedo, 0.0, 1.0), jnp.maximum(params.k_s, 0.0), log_e - mean),
     )
-    return params, state, loss
+    return params, state, loss, overflow
 
 
 def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, albedo0, observed,
@@ -188,8 +194,16 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
             shadows.ensure_budget(lighting_of(params).sun_direction)
         decay = 0.1 ** (epoch // schedule.decay_every)
         rates = jax.tree.map(lambda r, decay=decay: r * decay, base_rates)
-        params, state, value = _epoch(params, state, rates, samples, verts, faces, weight, train,
-                                      config, max(shadows.budget, 1))  # fmt: skip
+        stepped = _epoch(params, state, rates, samples, verts, faces, weight, train, config,
+                         max(shadows.budget, 1))  # fmt: skip
+        if bool(stepped[3]):  # a frame's shadows had holes: a larger budget, the same epoch
+            previous = shadows.budget
+            shadows.ensure_budget(lighting_of(params).sun_direction)
+            if shadows.budget == previous:
+                raise PhotometricError("shadow map tile budget overflow (a bug)")
+            stepped = _epoch(params, state, rates, samples, verts, faces, weight, train,
+                             config, shadows.budget)  # fmt: skip
+        params, state, value, _ = stepped
         loss = float(value)
         if not math.isfinite(loss):
             raise PhotometricError(

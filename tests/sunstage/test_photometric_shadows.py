@@ -55,3 +55,30 @@ def test_the_same_direction_is_not_shadowed_twice(monkeypatch):
     assert len(calls) == 1
     other = shadows(jnp.asarray([0.1, 0.8, 0.6]))
     assert len(calls) == 2 and not np.array_equal(np.asarray(other), np.asarray(first))
+
+
+def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
+    """The Adam epoch redoes a step whose shadows had holes; its cost says when they had."""
+    from sunstage import photometric_adam
+
+    verts, faces, points = _frames()
+    n, m = points.shape[:2]
+    unit = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0]), (n, m, 3))
+    samples = photometric.Samples(
+        color=jnp.full((n, m, 3), 0.3), uv=jnp.full((n, m, 2), 0.5), normal=points / 0.08,
+        dp_du=unit, dp_dv=unit, view=unit, points=points,
+        region=jnp.zeros((n, m), jnp.int32), weight=jnp.ones((n, m)),
+    )  # fmt: skip
+    params = photometric_adam.PaperParams(
+        albedo=jnp.full((16, 16, 3), 0.4), k_s=jnp.zeros(1), shininess=jnp.full(1, 16.0),
+        sun_direction=jnp.asarray([0.0, 0.8, 0.6]), log_sun_rgb=jnp.zeros(3),
+        sky_sh=jnp.zeros((9, 3)), displacement_mm=jnp.zeros((16, 16)), log_exposure=jnp.zeros(n),
+    )  # fmt: skip
+    config = PhotometricConfig(shadow_resolution=64)
+    args = (params, samples, jnp.asarray(verts), jnp.asarray(faces), samples.weight, config)
+    enough = int(photometric._max_shadow_need(jnp.asarray(verts), jnp.asarray(faces),
+                                              params.sun_direction, 64))  # fmt: skip
+    cost, overflow = photometric_adam._loss(*args, enough)
+    short_cost, short = photometric_adam._loss(*args, 256)
+    assert not bool(overflow) and bool(short)
+    assert np.isfinite(float(cost)) and float(short_cost) != float(cost)
