@@ -657,7 +657,7 @@ def _visibility(verts, faces, points, light_dir, max_tiles: int, resolution: int
 
 
 @functools.partial(jax.jit, static_argnames="resolution")
-def _max_shadow_need(verts, faces, light_dir, resolution: int):
+def _max_frame_shadow_need(verts, faces, light_dir, resolution: int):
     """Return the most tile slots any frame's culled shadow map toward ``light_dir`` needs."""
     need = jax.vmap(lambda v: shadow_tile_count(v, faces, light_dir, resolution=resolution,
                                                 cull_backfaces=True))  # fmt: skip
@@ -681,9 +681,17 @@ class _Shadows:
         """Grow the tile budget to what the shadow maps of ``frames`` (all by default)
         toward ``light_dir`` need, with a 20% margin so that the sun's steps rarely outgrow
         it (each new budget compiles the shadow pass again)."""
-        need = int(_max_shadow_need(self.verts[frames], self.faces, light_dir,
-                                    self.config.shadow_resolution))  # fmt: skip
+        need = int(_max_frame_shadow_need(self.verts[frames], self.faces, light_dir,
+                                          self.config.shadow_resolution))  # fmt: skip
         self.budget = max(self.budget, int(need * 1.2) + 256)
+
+    def grow_after_overflow(self, light_dir) -> None:
+        """Grow the budget to every frame's need after a shadow pass toward ``light_dir``
+        overflowed it; that is enough by construction, so an overflow again is a bug."""
+        previous = self.budget
+        self.ensure_budget(light_dir)
+        if self.budget == previous:
+            raise PhotometricError("shadow map tile budget overflow (a bug)")
 
     def __call__(self, light_dir) -> Array:
         if self.config.shadows == "off":
@@ -702,10 +710,7 @@ class _Shadows:
             if not bool(overflow):
                 self._last = (key, visibility)
                 return visibility
-            previous = self.budget
-            self.ensure_budget(light_dir)  # every frame's need: enough by construction
-            if self.budget == previous:
-                raise PhotometricError("shadow map tile budget overflow (a bug)")
+            self.grow_after_overflow(light_dir)
 
 
 # ---------------------------------------------------------------------------------------

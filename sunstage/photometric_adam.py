@@ -197,10 +197,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
         stepped = _epoch(params, state, rates, samples, verts, faces, weight, train, config,
                          max(shadows.budget, 1))  # fmt: skip
         if bool(stepped[3]):  # a frame's shadows had holes: a larger budget, the same epoch
-            previous = shadows.budget
-            shadows.ensure_budget(lighting_of(params).sun_direction)
-            if shadows.budget == previous:
-                raise PhotometricError("shadow map tile budget overflow (a bug)")
+            shadows.grow_after_overflow(lighting_of(params).sun_direction)
             stepped = _epoch(params, state, rates, samples, verts, faces, weight, train,
                              config, shadows.budget)  # fmt: skip
         params, state, value, _ = stepped

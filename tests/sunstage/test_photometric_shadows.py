@@ -76,8 +76,8 @@ def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
     )  # fmt: skip
     config = PhotometricConfig(shadow_resolution=64)
     args = (params, samples, jnp.asarray(verts), jnp.asarray(faces), samples.weight, config)
-    enough = int(photometric._max_shadow_need(jnp.asarray(verts), jnp.asarray(faces),
-                                              params.sun_direction, 64))  # fmt: skip
+    enough = int(photometric._max_frame_shadow_need(jnp.asarray(verts), jnp.asarray(faces),
+                                                    params.sun_direction, 64))  # fmt: skip
     cost, overflow = photometric_adam._loss(*args, enough)
     short_cost, short = photometric_adam._loss(*args, 256)
     assert not bool(overflow) and bool(short)
