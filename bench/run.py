@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import pathlib
 import sys
 import time
@@ -31,9 +32,12 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sunstage.xla_flags import prefer_fast_compilation
+    from sunstage.xla_flags import CACHE_VARIABLE, prefer_fast_compilation
 
     prefer_fast_compilation()  # what the command line compiles with, before JAX starts
+    # The fits are timed as on a fresh machine, compiling every program: no compilation
+    # cache unless SUNSTAGE_COMPILE_CACHE names one (speed_accuracy.json records which).
+    os.environ.setdefault(CACHE_VARIABLE, "off")
     parser = argparse.ArgumentParser(prog="bench.run", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (minutes)")
     parser.add_argument("--force", action="store_true", help="rerun benchmarks that have results")

@@ -110,6 +110,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
     from bench.coarse import _capture
     from sunstage.io import write_json
+    from sunstage.xla_flags import compilation_cache_folder
 
     out_dir = pathlib.Path(out_dir)
     capture = _capture(quick, out_dir)
@@ -162,10 +163,13 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     })  # fmt: skip
     rows["paper"] = paper
     default_s = rows["default"]["wall_s"]
+    cache = compilation_cache_folder()
     result = {
         "benchmark": "speed_accuracy",
         "quick": quick,
         "capture": capture.name,
+        # None: every fit compiled its programs, as on a fresh machine (bench.run's default).
+        "compile_cache": None if cache is None else str(cache),
         "configs": rows,
         "paper_over_default_time": round(full_s / default_s, 1),
         "default_minus_paper_relight_psnr": round(

@@ -7,7 +7,7 @@ import importlib
 import sys
 
 from sunstage.errors import SunstageError
-from sunstage.xla_flags import prefer_fast_compilation
+from sunstage.xla_flags import prefer_fast_compilation, use_compilation_cache
 
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
 # subcommand and sets ``func`` (taking the parsed namespace, returning an exit code).
@@ -33,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the process exit code."""
     prefer_fast_compilation()  # before anything starts JAX's backend
     args = build_parser().parse_args(argv)
+    if args.command != "bench":  # the benchmarks time fits as on a fresh machine (bench.run)
+        use_compilation_cache()
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

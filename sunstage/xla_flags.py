@@ -18,6 +18,10 @@ XLA reads ``XLA_FLAGS`` once, when JAX first starts its CPU backend, and it abor
 process on a flag it does not know. The flag is therefore only added if the library
 that parses it defines it (a later jaxlib may drop it), and it only takes effect if
 nothing in the process has run a JAX computation yet.
+
+Compilation is also what a second fit on the same machine would repeat: the same steps at
+the same shapes. The command line therefore keeps compiled programs in a persistent cache
+(:func:`use_compilation_cache`), so that only a machine's first fit pays for them.
 """
 
 from __future__ import annotations
@@ -27,6 +31,13 @@ import mmap
 import os
 from pathlib import Path
 
+CACHE_VARIABLE = "SUNSTAGE_COMPILE_CACHE"
+_CACHE_OFF = {"off", "0", "false", "no"}
+# Programs compiled faster than this are not worth a file each (a fit compiles hundreds of
+# one-operation programs in milliseconds; its steps take seconds).
+CACHE_MIN_COMPILE_SECONDS = 0.2
+# Beyond this size the least recently used entries go (the demo writes about 10 MB).
+CACHE_MAX_BYTES = 2 << 30
 FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters"
 
 
@@ -64,3 +75,43 @@ def prefer_fast_compilation() -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {FUSION_EMITTERS_FLAG}=false".strip()
     return True
+
+
+def compilation_cache_folder() -> Path | None:
+    """Return where the command line caches compiled programs, or None where it does not.
+
+    ``$SUNSTAGE_COMPILE_CACHE`` names the folder, or turns the cache off with ``off``;
+    unset, it is ``$XDG_CACHE_HOME/sunstage/jax`` (``~/.cache/sunstage/jax``)."""
+    setting = os.environ.get(CACHE_VARIABLE, "").strip()
+    if setting.lower() in _CACHE_OFF:
+        return None
+    if setting:
+        return Path(setting).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "sunstage" / "jax"
+
+
+def use_compilation_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache in :func:`compilation_cache_folder`;
+    return the folder in use (None: off, or the folder cannot be made).
+
+    A cache entry is found by the program's text and the compiler's version and options
+    (``XLA_FLAGS`` included), so a hit returns what compiling would. A cache the process
+    already set up (the test suite's) is left as it is."""
+    import jax
+
+    chosen = jax.config.jax_compilation_cache_dir
+    if chosen:
+        return Path(chosen)
+    folder = compilation_cache_folder()
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: compile every time, as without the cache
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_SECONDS)
+    # A size limit also turns on the cache's file locks: two fits may share the folder.
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return folder

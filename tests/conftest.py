@@ -33,6 +33,9 @@ if os.environ[_CACHE_VARIABLE] != "off":
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
     jax.config.update("jax_compilation_cache_max_size", 8 << 30)
+# Nor does the command line's own cache (sunstage.xla_flags) serve the fits the tests run
+# in subprocesses: they compile as on a fresh machine and leave nothing in the home folder.
+os.environ.setdefault("SUNSTAGE_COMPILE_CACHE", "off")
 
 import pytest  # noqa: E402
 

@@ -48,3 +48,63 @@ def test_the_command_line_sets_it_before_it_runs_a_command(monkeypatch):
     with pytest.raises(SystemExit):
         main(["model", "--help"])
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=false"
+
+
+def test_the_compilation_cache_folder_follows_the_variable(monkeypatch, tmp_path):
+    monkeypatch.delenv(xla_flags.CACHE_VARIABLE, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert xla_flags.compilation_cache_folder() == tmp_path / "xdg" / "sunstage" / "jax"
+    monkeypatch.setenv(xla_flags.CACHE_VARIABLE, str(tmp_path / "mine"))
+    assert xla_flags.compilation_cache_folder() == tmp_path / "mine"
+    for off in ("off", "OFF", "0", "no"):
+        monkeypatch.setenv(xla_flags.CACHE_VARIABLE, off)
+        assert xla_flags.compilation_cache_folder() is None
+
+
+_COMPILE_ONCE = """
+import jax, jax.numpy as jnp, jax.monitoring
+from sunstage import xla_flags
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None)
+print(xla_flags.use_compilation_cache())
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # a tiny program too
+jax.jit(lambda x: jnp.sin(x) * 3.0 + x @ x.T)(jnp.ones((7, 7))).block_until_ready()
+print(len(hits))
+"""
+
+
+def test_a_second_process_reads_what_the_first_compiled(tmp_path):
+    folder = tmp_path / "cache"
+    env = {**os.environ, xla_flags.CACHE_VARIABLE: str(folder)}
+
+    def run():
+        done = subprocess.run([sys.executable, "-c", _COMPILE_ONCE], env=env, check=True,
+                              capture_output=True, text=True)  # fmt: skip
+        return done.stdout.split()
+
+    assert run() == [str(folder), "0"]  # compiled, and written
+    assert any(folder.glob("*-cache"))
+    used, hits = run()  # read back (the program and the eager ones before it)
+    assert used == str(folder) and int(hits) >= 1
+    env[xla_flags.CACHE_VARIABLE] = "off"
+    assert run() == ["None", "0"]
+
+
+def _cache_in_use(env: dict, before: str = "") -> str:
+    code = f"import jax\n{before}\nfrom sunstage import xla_flags\n"
+    code += "print(xla_flags.use_compilation_cache(), jax.config.jax_compilation_cache_dir)"
+    done = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True,
+                          text=True)  # fmt: skip
+    return done.stdout.strip()
+
+
+def test_a_cache_already_set_up_is_kept_and_an_unwritable_one_is_skipped(tmp_path):
+    env = {**os.environ, xla_flags.CACHE_VARIABLE: str(tmp_path / "elsewhere")}
+    chosen = f"jax.config.update('jax_compilation_cache_dir', '{tmp_path / 'chosen'}')"
+    assert _cache_in_use(env, chosen) == f"{tmp_path / 'chosen'} {tmp_path / 'chosen'}"
+    assert not (tmp_path / "elsewhere").exists()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    env[xla_flags.CACHE_VARIABLE] = str(blocker / "cache")
+    assert _cache_in_use(env) == "None None"
