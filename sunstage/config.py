@@ -210,6 +210,8 @@ class PhotometricConfig:
     shadow_bias: float = 0.01
     # Robust photometric term (linear RGB): Cauchy weights with this scale (IRLS).
     robust_scale: float = 0.05
+    # The same while the sun direction is free (the first sun_levels levels).
+    sun_robust_scale: float = 0.05
     # Albedo: each texel's least-squares value pulled toward its neighbourhood mean with this
     # weight (in units of one sample with unit shading); also fills unobserved texels.
     albedo_smoothness: float = 0.5
@@ -252,8 +254,10 @@ class PhotometricConfig:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
         if self.sky_ridge < 0:
             raise ConfigError("photometric.sky_ridge must be >= 0")
-        if self.robust_scale <= 0 or self.albedo_smoothness < 0:
-            raise ConfigError("photometric.robust_scale > 0 and albedo_smoothness >= 0")
+        if self.robust_scale <= 0 or self.sun_robust_scale <= 0 or self.albedo_smoothness < 0:
+            raise ConfigError(
+                "photometric.robust_scale > 0, sun_robust_scale > 0 and albedo_smoothness >= 0"
+            )
         if self.displacement_steps < 0 or self.displacement_learning_rate <= 0:
             raise ConfigError("photometric.displacement_steps >= 0, learning rate > 0")
         if self.holdout_every < 0 or self.holdout_every == 1:

@@ -27,6 +27,7 @@ subproblem, so a handful of alternations converge.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -926,6 +927,13 @@ def photometric_fit(
         finest = level == len(levels) - 1
         albedo = jax.image.resize(reflectance.albedo, (level_size, level_size, 3), "linear")
         reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
+        scale = _robust_scale(config, level)
+        if level > 0 and scale != _robust_scale(config, level - 1):
+            # The weights so far are the wider scale's: the first alternation at the
+            # narrower one starts from its own (a resumed fit does the same).
+            _, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
+                            scale)  # fmt: skip
+            robust = _robust_weights(pred - samples.color, weight, scale)
         previous_cost = math.inf
         converged = False
         for _ in range(config.alternations):
@@ -960,7 +968,7 @@ def photometric_fit(
                 )  # fmt: skip
             visibility = timed("shadows", shadows, lighting.sun_direction)
             cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                               config.robust_scale)  # fmt: skip
+                               scale)  # fmt: skip
             state_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in
                                jax.tree.leaves((reflectance, lighting, exposure)))  # fmt: skip
             if not (math.isfinite(cost) and state_finite):
@@ -980,7 +988,7 @@ def photometric_fit(
                 report(f"alternation {iteration + 1}: a non-finite step was undone", None, None)
                 iteration += 1
                 break
-            robust = _robust_weights(pred - samples.color, weight, config.robust_scale)
+            robust = _robust_weights(pred - samples.color, weight, scale)
             history.append({"stage": "alternation", "level": level_size, "iteration": iteration,
                             "cost": cost,
                             "seconds": time.perf_counter() - start,
@@ -1011,6 +1019,14 @@ def photometric_fit(
     return finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
                       robust, observed, search_costs, candidates, timings, history,
                       start, scores_only)  # fmt: skip
+
+
+def _robust_scale(config: PhotometricConfig, level: int) -> float:
+    """Return the Cauchy scale of the IRLS weights on texture level ``level``: the wider
+    ``sun_robust_scale`` while the sun direction is free, ``robust_scale`` after."""
+    if level < config.sun_levels and config.sun_steps > 0:
+        return config.sun_robust_scale
+    return config.robust_scale
 
 
 def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
@@ -1063,9 +1079,10 @@ def sun_search(search: Samples, search_weight, albedo0, candidates, config: Phot
     coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
     albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
     exposure = jnp.ones(search.weight.shape[0])
-    return _search_costs(
-        search, albedo_search, candidates, exposure, search_weight, LinearSolve.of(config)
-    )
+    # The search has no specular (k_s = 0): its lobe is named once, so that candidates
+    # that differ in it alone (model selection's) share one compiled search.
+    solve = dataclasses.replace(LinearSolve.of(config), specular_model="blinn_phong")
+    return _search_costs(search, albedo_search, candidates, exposure, search_weight, solve)
 
 
 def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,

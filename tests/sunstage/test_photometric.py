@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from sunstage import photometric
-from sunstage.config import PhotometricConfig
+from sunstage.config import ConfigError, PhotometricConfig
 from sunstage.metrics import angle_deg
 from tests.sunstage.photometric_cases import SMALL, synthetic_capture, truth_inputs
 
@@ -62,8 +62,11 @@ def test_an_overcast_capture_is_flagged(tmp_path_factory, model):
 
 
 def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
-    """Same inputs and seed give the same fit, whether or not it was stopped and resumed."""
-    config = PhotometricConfig(**{**SMALL.__dict__, "alternations": 1})
+    """Same inputs and seed give the same fit, whether or not it was stopped and resumed;
+    the second level is past the sun's, so it is also the change of robust scale."""
+    config = PhotometricConfig(
+        **{**SMALL.__dict__, "alternations": 1, "sun_levels": 1, "sun_robust_scale": 0.5}
+    )
     inputs, _ = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
     reference = photometric.photometric_fit(inputs, faces, config)
@@ -233,3 +236,13 @@ def test_the_albedo_prior_averages_each_texels_neighbours_inside_the_map(size):
     count = sum(inside[w] for w in windows)
     mean = np.asarray(photometric._neighbourhood_mean(jnp.asarray(image)))
     np.testing.assert_allclose(mean, total / count[..., None], rtol=1e-6)
+
+
+def test_the_wider_robust_scale_holds_while_the_sun_is_free():
+    config = PhotometricConfig(texture_levels=3, sun_levels=1, robust_scale=0.05,
+                               sun_robust_scale=0.5)  # fmt: skip
+    assert [photometric._robust_scale(config, level) for level in range(3)] == [0.5, 0.05, 0.05]
+    fixed = PhotometricConfig(texture_levels=2, sun_levels=2, sun_steps=0, sun_robust_scale=0.5)
+    assert photometric._robust_scale(fixed, 0) == fixed.robust_scale  # no sun steps at all
+    with pytest.raises(ConfigError, match="sun_robust_scale"):
+        PhotometricConfig(sun_robust_scale=0.0)
