@@ -94,7 +94,8 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     def score(candidate: PhotometricConfig) -> float:
         key = repr(candidate)
         if key not in cache:
-            fit = photometric_fit(small, faces, candidate, scores_only=True)
+            fit = photometric_fit(small, faces, candidate, scores_only=True,
+                                  traced_options=True)  # fmt: skip
             cache[key] = float(fit.diagnostics["heldout_sample_psnr"])
         return cache[key]
 

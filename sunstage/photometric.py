@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from renderer.geometry import (
     displaced_normals,
@@ -72,23 +72,49 @@ class PhotometricError(SunstageError):
     """The photometric fit cannot run on these inputs (no skin seen, NaN in the fit)."""
 
 
-@dataclass(frozen=True)
-class LinearSolve:
+# The specular lobes in a fixed order: a traced lobe is an index into it.
+SPECULAR_NAMES = tuple(SPECULAR_MODELS)
+
+
+class LinearSolve(eqx.Module):
     """What the closed-form light and albedo solves read from a ``PhotometricConfig``.
 
-    It is the static argument of the jitted steps that call them, instead of the whole
-    config: a static argument's every change compiles a step again, and model selection's
-    candidates each change one option that most steps never read."""
+    It goes into the jitted steps that call them instead of the whole config: a static
+    argument's every change compiles a step again, and model selection's candidates each
+    change one option that most steps never read. The lobe and the sun colour are Python
+    values (constants of the compiled step, one compilation each) or, with ``traced``,
+    arrays: a lobe index into :data:`SPECULAR_NAMES` and a boolean, so that one
+    compilation serves every value (the steps then branch at run time)."""
 
-    specular_model: str
-    sun_colour: bool
+    specular_model: str | Int[Array, ""]
+    sun_colour: bool | Bool[Array, ""]
     sky_ridge: float
     albedo_smoothness: float
 
     @classmethod
-    def of(cls, config: PhotometricConfig) -> LinearSolve:
+    def of(cls, config: PhotometricConfig, traced: bool = False) -> LinearSolve:
+        if traced:
+            return cls(jnp.asarray(SPECULAR_NAMES.index(config.specular_model), jnp.int32),
+                       jnp.asarray(config.sun_colour), config.sky_ridge,
+                       config.albedo_smoothness)  # fmt: skip
         return cls(config.specular_model, config.sun_colour, config.sky_ridge,
                    config.albedo_smoothness)  # fmt: skip
+
+
+def _branch(flag, on_true, on_false, *operands):
+    """Return ``on_true(*operands)`` if ``flag`` else ``on_false(*operands)``: chosen while
+    tracing for a Python bool, at run time (``lax.cond``) for a traced one."""
+    if isinstance(flag, bool):
+        return (on_true if flag else on_false)(*operands)
+    return jax.lax.cond(flag, on_true, on_false, *operands)
+
+
+def _lobe_model(specular_model):
+    """Return the ``renderer.shading`` model function of a lobe name or traced index."""
+    if isinstance(specular_model, str):
+        return SPECULAR_MODELS[specular_model]
+    models = tuple(SPECULAR_MODELS[name] for name in SPECULAR_NAMES)
+    return lambda *args: jax.lax.switch(specular_model, models, *args)
 
 
 class Samples(eqx.Module):
@@ -298,7 +324,7 @@ def _sun_terms(samples, normal, light_dir, shininess_px, specular_model="blinn_p
     per unit ``k_s`` and irradiance (Blinn-Phong's ``(s + 2) / (2 pi) cos_h^s cos_l``, or
     the Beckmann lobe: ``renderer.shading.SPECULAR_MODELS``)."""
     ones = jnp.ones(normal.shape, normal.dtype)
-    diffuse, specular = SPECULAR_MODELS[specular_model](
+    diffuse, specular = _lobe_model(specular_model)(
         ones * math.pi, jnp.ones_like(shininess_px), shininess_px, normal, samples.view,
         jnp.broadcast_to(light_dir, normal.shape), ones,
     )  # fmt: skip
@@ -434,12 +460,19 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
     scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
     ridge = jnp.diag(jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype))[None] * scale
-    if sun_colour:
-        x = jnp.linalg.solve(gram + ridge, rhs[..., None])[..., 0]  # (3, 10)
-        return x[:, 0], x[:, 1:].T
-    # One grey sun: unknowns [E, L (9 x 3)], the channels coupled through E.
-    big = jnp.zeros((28, 28), normal.dtype)
-    big_rhs = jnp.zeros(28, normal.dtype)
+    return _branch(sun_colour, _coloured_sun, _grey_sun, gram, rhs, ridge)
+
+
+def _coloured_sun(gram, rhs, ridge):
+    """Per channel c, unknowns [E_c, L_kc]: return ``(sun_rgb (3,), sky_sh (9, 3))``."""
+    x = jnp.linalg.solve(gram + ridge, rhs[..., None])[..., 0]  # (3, 10)
+    return x[:, 0], x[:, 1:].T
+
+
+def _grey_sun(gram, rhs, ridge):
+    """One grey sun: unknowns [E, L (9 x 3)], the channels coupled through E."""
+    big = jnp.zeros((28, 28), gram.dtype)
+    big_rhs = jnp.zeros(28, gram.dtype)
     big = big.at[0, 0].set(jnp.sum(gram[:, 0, 0]))
     big_rhs = big_rhs.at[0].set(jnp.sum(rhs[:, 0]))
     for c in range(3):
@@ -453,18 +486,24 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
 
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
-                   n_regions: int, grid, per_region: bool,
-                   specular_model: str = "blinn_phong"):  # fmt: skip
+                   n_regions: int, grid, per_region,
+                   specular_model="blinn_phong"):  # fmt: skip
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
-    ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost."""
+    ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost.
+
+    ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
     sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     diffuse = (
         albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
     )
     residual = samples.color - exposure[:, None, None] * diffuse
-    region = samples.region if per_region else jnp.zeros_like(samples.region)
-    groups = n_regions if per_region else 1
+    traced = not isinstance(per_region, bool)
+    if traced:  # one group per region either way; "global" puts every sample in the first
+        region = jnp.where(per_region, samples.region, 0)
+    else:
+        region = samples.region if per_region else jnp.zeros_like(samples.region)
+    groups = n_regions if traced or per_region else 1
     best_cost = jnp.full(groups, jnp.inf)
     best_k = jnp.zeros(groups)
     best_s = jnp.full(groups, grid[0])
@@ -485,6 +524,8 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, k, best_k)
         best_s = jnp.where(better, s, best_s)
+    if traced:
+        return jnp.where(per_region, best_k, best_k[0]), jnp.where(per_region, best_s, best_s[0])
     if not per_region:
         best_k = jnp.full(n_regions, best_k[0])
         best_s = jnp.full(n_regions, best_s[0])
@@ -759,10 +800,10 @@ def _px(reflectance: Reflectance, samples: Samples):
 
 @eqx.filter_jit
 def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                         scale):  # fmt: skip
+                         scale, specular_model):  # fmt: skip
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility, exposure,
-                          reflectance.specular_model)  # fmt: skip
+                          specular_model)  # fmt: skip
     r2 = jnp.sum((pred - samples.color) ** 2, axis=-1)
     if scale is None:  # the weighted least squares a Gauss-Newton step minimises
         return jnp.sum(weight * r2), pred
@@ -772,9 +813,11 @@ def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exp
 @eqx.filter_jit
 def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure, robust, train,
                    config: LinearSolve, n_regions: int, shininess_grid: tuple[float, ...],
-                   per_region: bool, fit_exposure: bool):  # fmt: skip
+                   per_region, fit_exposure):  # fmt: skip
     """Return ``(reflectance, lighting, exposure, observed)`` after one pass of the closed-form
-    solves: sun RGB and sky, albedo, specular, exposure (each given the others)."""
+    solves: sun RGB and sky, albedo, specular, exposure (each given the others).
+
+    ``per_region`` and ``fit_exposure``: Python bools, or traced ones (``LinearSolve``)."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
                                lighting.sun_direction, robust, config)  # fmt: skip
@@ -787,22 +830,27 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
                                     robust, n_regions, shininess_grid, per_region,
                                     config.specular_model)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
-    if fit_exposure:
+
+    def solved(exposure):
         albedo_px, k_s_px, s_px = _px(reflectance, samples)
         unit = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
                               jnp.ones_like(exposure), config.specular_model)  # fmt: skip
         # Held-out frames get their own gain too: it is a per-frame nuisance, which the
         # other frames cannot predict.
         everyone = robust + jnp.where(train[:, None], 0.0, samples.weight)
-        exposure = solve_exposure(samples, unit, everyone, train)
+        return solve_exposure(samples, unit, everyone, train)
+
+    exposure = _branch(fit_exposure, solved, lambda exposure: exposure, exposure)
     return reflectance, lighting, exposure, observed
 
 
-def _cost(samples, normal, reflectance, lighting, visibility, exposure, weight, scale):
+def _cost(samples, normal, reflectance, lighting, visibility, exposure, weight, scale,
+          specular_model):  # fmt: skip
     """Return the robust (Cauchy, ``scale``) cost as a float, or with ``scale`` None the
-    weighted sum of squares; and the prediction."""
+    weighted sum of squares; and the prediction (``specular_model``: a name or a traced
+    index, ``LinearSolve``)."""
     cost, pred = _cost_and_prediction(samples, normal, reflectance, lighting, visibility,
-                                      exposure, weight, scale)  # fmt: skip
+                                      exposure, weight, scale, specular_model)  # fmt: skip
     return float(cost), pred
 
 
@@ -814,10 +862,14 @@ def photometric_fit(
     progress: Callable[[str, int | None, float | None], None] | None = None,
     checkpoint: Path | None = None,
     scores_only: bool = False,
+    traced_options: bool = False,
 ) -> SceneFit:
     """Return the photometric ``SceneFit`` of the samples (see the module docstring).
 
     ``scores_only`` skips the diagnostics but the sample PSNRs (model selection's use).
+    ``traced_options``: the lobe, the sun colour, per-region specular and exposure go into
+    the compiled steps as arrays (:class:`LinearSolve`), so that fits differing in them
+    alone share every compilation (model selection's candidates).
 
     With ``checkpoint``, the state after the sun search and after every texture level is
     saved there (atomically); a later call with the same inputs and config resumes after
@@ -842,6 +894,14 @@ def photometric_fit(
     albedo0, count = initial_albedo(samples, weight, size)
     saver = _Checkpoint(checkpoint, _fingerprint(inputs, config)) if checkpoint else None
     resumed = saver.load() if saver else None
+    solve = LinearSolve.of(config, traced_options)
+    lobe = solve.specular_model
+    per_region, fit_exposure = config.specular == "region", config.exposure
+    # A Reflectance's lobe name is static: with traced options every candidate's carries
+    # the same (not a lobe's, so that reading it fails), and the fit's is set at the end.
+    lobe_name = "traced" if traced_options else config.specular_model
+    if traced_options:
+        per_region, fit_exposure = jnp.asarray(per_region), jnp.asarray(fit_exposure)
 
     # 1. Sun direction search.
     tick = time.perf_counter()
@@ -849,7 +909,8 @@ def photometric_fit(
     if resumed is not None:
         search_costs = jnp.asarray(resumed["search_costs"])
     else:
-        search_costs = sun_search(search, search_weight, albedo0, candidates, config)
+        search_costs = sun_search(search, search_weight, albedo0, candidates, config,
+                                  traced_options)  # fmt: skip
     direction = candidates[int(jnp.argmin(search_costs))]
     timings["sun_search"] = time.perf_counter() - tick
     report(f"sun search: best of {config.sun_candidates} directions", None, None)
@@ -867,7 +928,7 @@ def photometric_fit(
         k_s=jnp.zeros(n_regions),
         shininess=jnp.full(n_regions, 16.0),
         displacement=jnp.zeros((size, size)),
-        specular_model=config.specular_model,
+        specular_model=lobe_name,
     )
     lighting = Lighting(direction, jnp.ones(3), jnp.zeros((9, 3)))
     normal = samples.normal
@@ -903,7 +964,7 @@ def photometric_fit(
         )
         reflectance = Reflectance(
             *(jnp.asarray(resumed[k]) for k in ("albedo", "k_s", "shininess", "displacement")),
-            specular_model=config.specular_model,
+            specular_model=lobe_name,
         )
         exposure, robust = jnp.asarray(resumed["exposure"]), jnp.asarray(resumed["robust"])
         observed = jnp.asarray(resumed["observed"])
@@ -932,7 +993,7 @@ def photometric_fit(
             # The weights so far are the wider scale's: the first alternation at the
             # narrower one starts from its own (a resumed fit does the same).
             _, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                            scale)  # fmt: skip
+                            scale, lobe)  # fmt: skip
             robust = _robust_weights(pred - samples.color, weight, scale)
         previous_cost = math.inf
         converged = False
@@ -943,8 +1004,8 @@ def photometric_fit(
                     opt_state, damping)  # fmt: skip
             reflectance, lighting, exposure, observed = timed(
                 "linear_blocks", _linear_blocks, samples, normal, reflectance, lighting, visibility,
-                exposure, robust, train, LinearSolve.of(config), n_regions,
-                config.shininess_grid, config.specular == "region", config.exposure,
+                exposure, robust, train, solve, n_regions, config.shininess_grid, per_region,
+                fit_exposure,
             )  # fmt: skip
             # Displacement: a few Adam steps per alternation through the shading normals, so
             # that the sun direction is estimated on corrected normals (the coarse mesh's normals
@@ -955,7 +1016,7 @@ def photometric_fit(
                     "displacement", _displacement_steps, reflectance.displacement, opt_state,
                     samples, albedo_px, lighting, k_s_px, s_px, visibility, exposure, robust,
                     config.displacement_smoothness, config.displacement_magnitude,
-                    config.displacement_learning_rate, steps_each, config.specular_model,
+                    config.displacement_learning_rate, steps_each, lobe,
                 )  # fmt: skip
                 reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)
                 normal = shading_normals(samples, d)
@@ -964,11 +1025,11 @@ def photometric_fit(
             for _ in range(config.sun_steps if level < config.sun_levels else 0):
                 lighting, reflectance, damping = timed(
                     "sun_steps", _damped_sun_step, samples, normal, reflectance, lighting,
-                    visibility, exposure, robust, damping, config,
+                    visibility, exposure, robust, damping, solve,
                 )  # fmt: skip
             visibility = timed("shadows", shadows, lighting.sun_direction)
             cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                               scale)  # fmt: skip
+                               scale, lobe)  # fmt: skip
             state_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in
                                jax.tree.leaves((reflectance, lighting, exposure)))  # fmt: skip
             if not (math.isfinite(cost) and state_finite):
@@ -1016,9 +1077,13 @@ def photometric_fit(
             })  # fmt: skip
     timings.update(clock)
     timings["alternations"] = time.perf_counter() - tick
-    return finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
-                      robust, observed, search_costs, candidates, timings, history,
-                      start, scores_only)  # fmt: skip
+    fit = finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
+                     robust, observed, search_costs, candidates, timings, history,
+                     start, scores_only, lobe)  # fmt: skip
+    if traced_options:
+        named = dataclasses.replace(fit.reflectance, specular_model=config.specular_model)
+        fit = dataclasses.replace(fit, reflectance=named)
+    return fit
 
 
 def _robust_scale(config: PhotometricConfig, level: int) -> float:
@@ -1030,10 +1095,9 @@ def _robust_scale(config: PhotometricConfig, level: int) -> float:
 
 
 def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
-                     damping: float, config: PhotometricConfig):  # fmt: skip
+                     damping: float, solve: LinearSolve):  # fmt: skip
     """Return ``(lighting, reflectance, damping)`` after one damped Gauss-Newton step of
     the sun direction (:func:`_direction_step`), kept only if it lowers the cost."""
-    solve = LinearSolve.of(config)
     # The damping goes in as an array: a Python float is a static argument of filter_jit,
     # and every new value (it moves by 3x or 10x each step) was a new compilation.
     step, before = _direction_step(samples, normal, reflectance, lighting, visibility, exposure,
@@ -1041,7 +1105,8 @@ def _damped_sun_step(samples, normal, reflectance, lighting, visibility, exposur
     direction = _moved(lighting.sun_direction, step)
     projected, moved = _project_jit(samples, normal, reflectance, direction, visibility, exposure,
                                     robust, solve)  # fmt: skip
-    after, _ = _cost(samples, normal, projected, moved, visibility, exposure, robust, None)
+    after, _ = _cost(samples, normal, projected, moved, visibility, exposure, robust, None,
+                     solve.specular_model)  # fmt: skip
     if after <= float(before):  # False for a NaN step too: it is rejected
         return moved, projected, max(damping / 3, 1e-6)
     return lighting, reflectance, damping * 10
@@ -1073,28 +1138,32 @@ def initial_albedo(samples: Samples, weight, size: int):
     return albedo0 / jnp.maximum(jnp.max(albedo0), 1e-6) * 0.5, count
 
 
-def sun_search(search: Samples, search_weight, albedo0, candidates, config: PhotometricConfig):
-    """Return each candidate sun direction's cost (:func:`_search_costs`)."""
+def sun_search(search: Samples, search_weight, albedo0, candidates, config: PhotometricConfig,
+               traced: bool = False):  # fmt: skip
+    """Return each candidate sun direction's cost (:func:`_search_costs`); ``traced`` as in
+    :meth:`LinearSolve.of`."""
     size = albedo0.shape[0]
     coarse_size = max(16, size // 4)  # the search's albedo: a few samples per texel
     albedo_search = jax.image.resize(albedo0, (coarse_size, coarse_size, 3), "linear")
     exposure = jnp.ones(search.weight.shape[0])
     # The search has no specular (k_s = 0): its lobe is named once, so that candidates
     # that differ in it alone (model selection's) share one compiled search.
-    solve = dataclasses.replace(LinearSolve.of(config), specular_model="blinn_phong")
+    solve = dataclasses.replace(LinearSolve.of(config, traced), specular_model="blinn_phong")
     return _search_costs(search, albedo_search, candidates, exposure, search_weight, solve)
 
 
 def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,
                visibility, normal, robust, observed, search_costs, candidates,
                timings: dict, history: list, start: float,
-               scores_only: bool = False) -> SceneFit:  # fmt: skip
+               scores_only: bool = False, lobe=None) -> SceneFit:  # fmt: skip
     """Return the ``SceneFit`` of a finished solve, with its diagnostics and scores (only
-    the sample PSNRs with ``scores_only``)."""
+    the sample PSNRs with ``scores_only``). ``lobe``: the specular lobe, a name (the
+    config's by default) or a traced index (:class:`LinearSolve`)."""
+    lobe = config.specular_model if lobe is None else lobe
     samples = inputs.samples
     weight = samples.weight * jnp.asarray(inputs.train)[:, None]
     tick = time.perf_counter()
-    pred = _prediction(samples, normal, reflectance, lighting, visibility, exposure)
+    pred = _prediction(samples, normal, reflectance, lighting, visibility, exposure, lobe)
     if scores_only:
         return SceneFit(lighting=lighting, reflectance=reflectance, exposure=exposure,
                         regions=inputs.regions, diagnostics=_scores(pred, samples, inputs.train),
@@ -1133,11 +1202,11 @@ def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighti
 # The end of a fit, each one compiled program: run op by op, finishing a fit compiled
 # about a hundred one-operation programs in every process that fits.
 @eqx.filter_jit
-def _prediction(samples, normal, reflectance, lighting, visibility, exposure):
+def _prediction(samples, normal, reflectance, lighting, visibility, exposure, specular_model):
     """Return the model's linear RGB ``(N, M, 3)`` at the samples (:func:`render_samples`)."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     return render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
-                          exposure, reflectance.specular_model)  # fmt: skip
+                          exposure, specular_model)  # fmt: skip
 
 
 @eqx.filter_jit
@@ -1188,7 +1257,15 @@ def _jackknife_sun_deg(
         current, refl, damping = lighting, reflectance, 1e-3
         for _ in range(steps):
             current, refl, damping = _damped_sun_step(
-                samples, normal, refl, current, visibility, exposure, weights, damping, config
+                samples,
+                normal,
+                refl,
+                current,
+                visibility,
+                exposure,
+                weights,
+                damping,
+                LinearSolve.of(config),
             )
         directions.append(np.asarray(current.sun_direction, np.float64))
     directions = np.stack(directions)

@@ -30,7 +30,8 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
     }  # fmt: skip
     seen, shadow_sizes = [], set()
 
-    def fake_fit(inputs, faces, config, scores_only=False):
+    def fake_fit(inputs, faces, config, scores_only=False, traced_options=False):
+        assert scores_only and traced_options  # the candidates share their compilations
         seen.append((config.specular, config.exposure))
         shadow_sizes.add(config.shadow_resolution)
         psnr = table[(config.specular, config.exposure)]
@@ -101,9 +102,9 @@ def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory, 
     inputs, _ = truth_inputs(model, capture, config)
     with compilations(caplog) as compiled:
         _, record = model_selection.select_model(inputs, model.faces, config)
-    # The two candidates differ in an option that only the linear blocks read: they share
-    # the sun step's compilation (each compiled its own when the whole config was static).
-    assert compiled["_direction_step"] == 1 and compiled["_linear_blocks"] == 2
+    # The two candidates share every compilation: their options are traced (the linear
+    # blocks compiled once per candidate when the options were static).
+    assert compiled["_direction_step"] == 1 and compiled["_linear_blocks"] == 1
     scores = record["heldout_sample_psnr"]["exposure"]
     assert record["chosen"] == {"exposure": True}, scores
     assert scores["true"] > scores["false"] + config.select_margin_db

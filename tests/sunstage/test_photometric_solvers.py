@@ -133,3 +133,45 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
     calls["n"], bad = 0, {2, 3}
     with pytest.raises(photometric.PhotometricError, match="non-finite twice in a row"):
         photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+
+
+def test_traced_options_fit_as_the_static_ones_and_share_compilations(sunny, model, caplog):
+    """Model selection's candidates go in with their options traced: each candidate must
+    fit as the same options compiled in would, and a second candidate compile nothing."""
+    config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
+                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
+                                 displacement_steps=4)  # fmt: skip
+    inputs, _ = truth_inputs(model, sunny, config)
+    faces = np.asarray(model.faces)
+    options = [
+        dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=True),
+        dict(specular_model="blinn_phong", sun_colour=True, specular="region", exposure=False),
+    ]
+    steps = ("_linear_blocks", "_direction_step", "_project", "_search_costs",
+             "_displacement_steps", "_cost_and_prediction", "_prediction")  # fmt: skip
+
+    def traced_fits(*chosen):
+        with compilations(caplog) as compiled:
+            fits = [photometric.photometric_fit(inputs, faces, dataclasses.replace(config, **o),
+                                                scores_only=True, traced_options=True)
+                    for o in chosen]  # fmt: skip
+        return fits, {name: compiled[name] for name in steps}
+
+    _, alone = traced_fits(options[0])
+    traced, together = traced_fits(*options)
+    assert together == alone and alone["_linear_blocks"] == config.texture_levels
+    for option, fit in zip(options, traced, strict=True):
+        static = photometric.photometric_fit(inputs, faces, dataclasses.replace(config, **option),
+                                             scores_only=True)  # fmt: skip
+        assert fit.reflectance.specular_model == option["specular_model"]
+        for got, want in [(fit.lighting.sun_direction, static.lighting.sun_direction),
+                          (fit.lighting.sun_rgb, static.lighting.sun_rgb),
+                          (fit.reflectance.k_s, static.reflectance.k_s),
+                          (fit.exposure, static.exposure)]:  # fmt: skip
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-3, atol=1e-5)
+        assert fit.diagnostics["train_sample_psnr"] == pytest.approx(
+            static.diagnostics["train_sample_psnr"], abs=0.01
+        )
+    grey, coloured = (np.asarray(f.lighting.sun_rgb) for f in traced)
+    assert np.ptp(grey) == 0 and np.ptp(coloured) > 0  # the sun colour option took effect
+    assert np.ptp(np.asarray(traced[0].reflectance.k_s)) == 0  # one global k_s
