@@ -210,8 +210,11 @@ class PhotometricConfig:
     shadow_bias: float = 0.01
     # Robust photometric term (linear RGB): Cauchy weights with this scale (IRLS).
     robust_scale: float = 0.05
-    # The same while the sun direction is free (the first sun_levels levels).
-    sun_robust_scale: float = 0.05
+    # The same while the sun direction is free (the first sun_levels levels). Wider: at
+    # 0.05 the weights held the sun where it stood, moving it 0.1-0.25 deg per alternation
+    # without settling (6.4 deg off on one nominal stability capture, unflagged); at 0.5 it
+    # settles (that capture 2.7 deg; 4 seeds' mean error 2.26 -> 1.71 deg, bench/stability).
+    sun_robust_scale: float = 0.5
     # Albedo: each texel's least-squares value pulled toward its neighbourhood mean with this
     # weight (in units of one sample with unit shading); also fills unobserved texels.
     albedo_smoothness: float = 0.5
