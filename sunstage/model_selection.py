@@ -10,7 +10,9 @@ equal size (``specular_model``) take the better score.
 The reduced problem keeps every frame but ``select_samples`` samples per frame, one texture
 level of ``select_texture_size`` texels, ``select_alternations`` alternations and shadow
 maps of ``select_shadow_resolution`` texels: about a tenth of a full fit each, enough to
-rank the alternatives (measured in ``bench/photometric.py``), not to fit them.
+rank the alternatives (measured in ``bench/photometric.py``), not to fit them. The
+candidates' options go into the compiled steps as arrays (``photometric_fit(...,
+traced_options=True)``), so that all of them share one compilation of each step.
 """
 
 from __future__ import annotations
@@ -129,9 +131,8 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     }
     if record_path is not None:
         write_json(record_path, record)
-    # The candidates compiled every step that reads an option they differ in, and the full
-    # fit compiles its own at its sizes: drop the candidates' compilations, or a long
-    # process runs out of memory maps (vm.max_map_count), which LLVM reports as "Cannot
-    # allocate memory".
+    # The full fit compiles its own steps at its sizes: drop the candidates' compilations,
+    # or a long process runs out of memory maps (vm.max_map_count), which LLVM reports as
+    # "Cannot allocate memory".
     jax.clear_caches()
     return dataclasses.replace(config, **chosen), record

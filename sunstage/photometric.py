@@ -19,7 +19,9 @@ others are fixed, so the fit alternates closed-form solves (robustly weighted le
 
 and Gauss-Newton steps for the sun direction (2 unknowns, shadows held for the step). The
 direction starts from a search over a few hundred directions on a subsample, without
-shadows. Displacement, last, is fitted by Adam through the shading normals.
+shadows. Displacement, last, is fitted by Adam through the shading normals. The robust
+weights are Cauchy's (IRLS), wider while the sun is free (``sun_robust_scale``): narrow
+weights trust most the samples the current sun already explains, which held it in place.
 
 Where the paper ran Adam on everything for 4,000 epochs, each block here is exact for its
 subproblem, so a handful of alternations converge.
