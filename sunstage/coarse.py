@@ -1181,6 +1181,15 @@ def save_coarse_fit(fit: CoarseFit, directory: Path, frame_indices=None) -> None
     )
 
 
+def geometry_flags(metrics: dict, config: CoarseConfig) -> list[str]:
+    """Return ``["POOR_GEOMETRY"]`` where the coarse fit's ``metrics`` (its metrics.json)
+    give a median skin IoU against the masks under ``config.poor_geometry_iou``, else ``[]``
+    (also where the fit measured no IoU: no masks). A silhouette that far off the masks
+    misplaces the skin the photometric stage reads, and its relit images are wrong there."""
+    iou = (metrics.get("mask_iou") or {}).get("median")
+    return ["POOR_GEOMETRY"] if iou is not None and iou < config.poor_geometry_iou else []
+
+
 def _finite_or_none(value):
     value = float(value)
     return round(value, 4) if math.isfinite(value) else None

@@ -108,6 +108,11 @@ class CoarseConfig:
     # An outline's gradient only reaches about a pixel, so coarse levels move it further.
     mask_levels: int = 1
     mask_steps: int = 8
+    # POOR_GEOMETRY (a flag in fit.json) where the fit's median skin IoU against the masks
+    # is under this. On the stability sweep's 128² captures every fit under 0.97 failed
+    # (three: 3 px landmark noise twice, one nominal subject) and every other was at 0.978
+    # or more; the standard capture's is 0.983.
+    poor_geometry_iou: float = 0.97
     solver: SolverConfig = SolverConfig()
     adam: AdamRates = AdamRates()  # used when solver.method = "adam"
 
@@ -116,6 +121,8 @@ class CoarseConfig:
             raise ConfigError("coarse.landmark_sigma_px and robust_threshold_px must be positive")
         if self.jawline_weight < 0 or self.inner_weight <= 0:
             raise ConfigError("coarse.jawline_weight must be >= 0 and inner_weight > 0")
+        if not 0.0 <= self.poor_geometry_iou <= 1.0:
+            raise ConfigError("coarse.poor_geometry_iou must be between 0 and 1")
         if self.mask_weight < 0 or self.mask_resolution < 16 or self.mask_max_pixels < 64:
             raise ConfigError(
                 "coarse.mask_weight must be >= 0, mask_resolution >= 16, mask_max_pixels >= 64"

@@ -67,7 +67,9 @@ from sunstage.params import CoarseParams
 # Specular regions, in priority order (a triangle takes the first region it belongs to);
 # the rest of the skin is the last, "skin".
 SPECULAR_REGIONS = ("lips", "nose", "forehead", "cheeks", "chin", "eyelids", "ears", "neck")
-FLAGS = ("OVERCAST", "TINTED_LIGHT", "LOW_COVERAGE", "NOT_CONVERGED")
+# The flags a fit.json may carry; the photometric stage raises all but POOR_GEOMETRY, which
+# the fit command raises from the coarse stage's metrics (sunstage.coarse.geometry_flags).
+FLAGS = ("OVERCAST", "TINTED_LIGHT", "LOW_COVERAGE", "NOT_CONVERGED", "POOR_GEOMETRY")
 
 
 class PhotometricError(SunstageError):

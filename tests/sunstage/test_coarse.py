@@ -10,13 +10,14 @@ from sunstage.coarse import (
     LandmarkObservations,
     _pseudo_huber,
     coarse_fit,
+    geometry_flags,
     landmark_noise_px,
     project_landmarks,
     stack_cameras,
     with_focal,
     with_landmark_noise,
 )
-from sunstage.config import CoarseConfig, SolverConfig
+from sunstage.config import CoarseConfig, ConfigError, SolverConfig
 from sunstage.params import CameraParams, CoarseParams, FaceParams, FrameParams, rotation_matrix
 
 
@@ -92,6 +93,16 @@ def test_frames_without_landmarks_and_frozen_parameters(model):
     assert float(jnp.abs(fit.params.face.identity).max()) == 0.0
     rmse = np.asarray(fit.landmark_rmse_px)
     assert np.isnan(rmse[2]) and np.nanmax(rmse) < 3.0
+
+
+def test_a_coarse_fit_off_the_masks_is_flagged():
+    config = CoarseConfig()
+    assert geometry_flags({"mask_iou": {"median": 0.96}}, config) == ["POOR_GEOMETRY"]
+    assert geometry_flags({"mask_iou": {"median": 0.98}}, config) == []
+    assert geometry_flags({"mask_iou": None}, config) == []  # no masks: nothing measured
+    assert geometry_flags({"mask_iou": {"median": 0.98}}, CoarseConfig(poor_geometry_iou=0.99))
+    with pytest.raises(ConfigError, match="poor_geometry_iou"):
+        CoarseConfig(poor_geometry_iou=1.5)
 
 
 def test_robust_residual_is_smooth_at_zero():

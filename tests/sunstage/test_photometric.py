@@ -139,6 +139,8 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
     config_file.write_text(to_toml(FitConfig(photometric=config)))
     out = tmp_path / "fit"
     shutil.copytree(write_truth_fit(sunny, tmp_path / "truth", model) / "coarse", out / "coarse")
+    # The metrics of a coarse fit whose silhouettes missed the masks: the command flags it.
+    (out / "coarse" / "metrics.json").write_text(json.dumps({"mask_iou": {"median": 0.9}}))
     command = [
         sys.executable,
         "-m",
@@ -175,6 +177,8 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
     record = json.loads((out / "fit.json").read_text())
     assert len(record["lighting"]["sun_direction"]) == 3 and len(record["lighting"]["sun_rgb"]) == 3
     assert set(record["diagnostics"]["flags"]) <= set(photometric.FLAGS)
+    assert "POOR_GEOMETRY" in record["diagnostics"]["flags"]
+    assert record["diagnostics"]["coarse_skin_iou_median"] == 0.9
     assert record["diagnostics"]["sun_direction_std_deg"] >= 0
     assert record["timings"]["total"] > 0
     for name in ("albedo", "specular", "shininess", "displacement", "normal"):
