@@ -52,12 +52,9 @@ def test_demo_writes_renders_a_coarse_and_a_photometric_fit_and_a_report(tmp_pat
     timings = json.loads((tmp_path / "fit" / "fit.json").read_text())["timings"]
     assert timings["coarse"] > 0 and timings["total"] >= timings["coarse"]
     photometric = status["photometric_fit"]
-    assert set(photometric["flags"]) <= {
-        "OVERCAST",
-        "TINTED_LIGHT",
-        "LOW_COVERAGE",
-        "NOT_CONVERGED",
-    }
+    from sunstage.photometric import FLAGS
+
+    assert set(photometric["flags"]) <= set(FLAGS)
     assert 0 <= photometric["sun_error_deg"] < 30  # 6 frames at 128²: a smoke test, not a score
     coarse = status["coarse_fit"]
     assert coarse["frames"] == 6 and coarse["landmark_rmse_px_median"] < 3.0
