@@ -1302,6 +1302,11 @@ def _scores(pred, samples, train) -> dict:
 SKIN_RG = (1.45, 1.9)
 SKIN_GB = (1.25, 1.6)
 TINT_TOLERANCE = 1.3  # a factor either side of the ranges before the light counts as tinted
+# LOW_COVERAGE where a face region saw the sun over a narrower range of angles (5th to 95th
+# percentile of the angle between its normals and the sun) than this. On the stability
+# sweep's 128² captures a full turn gave every region 100 degrees or more, and a 90- or
+# 45-degree turn 54-61 degrees, with sun errors up to 7 degrees and a 1-sigma of 0.1-0.2.
+LOW_COVERAGE_RANGE_DEG = 75.0
 
 
 def light_tint(albedo_skin, irradiance) -> dict:
@@ -1321,6 +1326,26 @@ def light_tint(albedo_skin, irradiance) -> dict:
 
     return {"skin_rg": round(rg, 3), "skin_gb": round(gb, 3),
             "tint_factor": round(max(outside(rg, *SKIN_RG), outside(gb, *SKIN_GB)), 3)}  # fmt: skip
+
+
+def light_flags(sun_to_sky: float, tint_factor: float, lit_fraction: float,
+                region_range_deg: dict, converged: bool, std_deg: float,
+                rival_cost_ratio: float) -> list[str]:  # fmt: skip
+    """Return the photometric stage's flags (:data:`FLAGS`) from its diagnostics: the
+    sun-to-sky ratio, the light's tint factor, the fraction of skin samples the sun lit,
+    each region's range of sun angles, whether the solve settled, the sun's 1-sigma and
+    the search's best rival direction's cost over the best's."""
+    flags = []
+    if sun_to_sky < 1.0:
+        flags.append("OVERCAST")
+    if tint_factor > TINT_TOLERANCE:
+        flags.append("TINTED_LIGHT")
+    narrowest = min(region_range_deg.values(), default=math.inf)
+    if lit_fraction < 0.2 or narrowest < LOW_COVERAGE_RANGE_DEG:
+        flags.append("LOW_COVERAGE")
+    if not converged or std_deg > 3.0 or rival_cost_ratio < 1.02:
+        flags.append("NOT_CONVERGED")
+    return flags
 
 
 def _diagnostics(samples, normal, lighting, reflectance, visibility, weight, observed, std_deg,
@@ -1361,17 +1386,10 @@ def _diagnostics(samples, normal, lighting, reflectance, visibility, weight, obs
     rival = next((float(costs[i] / costs[order[0]]) for i in order[1:]
                   if np.degrees(np.arccos(np.clip(np.dot(candidates[i], best_dir), -1, 1))) > 30),
                  math.inf)  # fmt: skip
-    flags = []
-    if sun_to_sky < 1.0:
-        flags.append("OVERCAST")
-    if tint["tint_factor"] > TINT_TOLERANCE:
-        flags.append("TINTED_LIGHT")
     size = inputs.texture_size
     face_fraction = float(np.sum(np.asarray(observed) > 0.5)) / (size * size)
-    if np.mean(lit[w]) < 0.2 or (region_range and min(region_range.values()) < 20.0):
-        flags.append("LOW_COVERAGE")
-    if not convergence["converged"] or std_deg > 3.0 or rival < 1.02:
-        flags.append("NOT_CONVERGED")
+    flags = light_flags(sun_to_sky, tint["tint_factor"], float(np.mean(lit[w])), region_range,
+                        convergence["converged"], std_deg, rival)  # fmt: skip
     return {
         "flags": flags,
         "sun_direction_std_deg": round(std_deg, 4),

@@ -252,3 +252,23 @@ def test_the_wider_robust_scale_holds_while_the_sun_is_free():
     assert photometric._robust_scale(fixed, 0) == fixed.robust_scale  # no sun steps at all
     with pytest.raises(ConfigError, match="sun_robust_scale"):
         PhotometricConfig(sun_robust_scale=0.0)
+
+
+def test_the_light_flags_follow_their_diagnostics():
+    nominal = dict(sun_to_sky=3.5, tint_factor=1.1, lit_fraction=0.5,
+                   region_range_deg={"cheeks": 110.0, "nose": 125.0}, converged=True,
+                   std_deg=0.1, rival_cost_ratio=1.06)  # fmt: skip
+    assert photometric.light_flags(**nominal) == []
+    changed = {
+        "OVERCAST": dict(sun_to_sky=0.6),
+        "TINTED_LIGHT": dict(tint_factor=1.4),
+        # A 90-degree turn: the stability sweep's regions saw 54-58 degrees of sun angles.
+        "LOW_COVERAGE": dict(region_range_deg={"cheeks": 110.0, "nose": 57.0}),
+        "NOT_CONVERGED": dict(std_deg=3.5),
+    }
+    for flag, change in changed.items():
+        assert photometric.light_flags(**{**nominal, **change}) == [flag]
+    assert photometric.light_flags(**{**nominal, "lit_fraction": 0.1}) == ["LOW_COVERAGE"]
+    assert photometric.light_flags(**{**nominal, "converged": False}) == ["NOT_CONVERGED"]
+    assert photometric.light_flags(**{**nominal, "rival_cost_ratio": 1.01}) == ["NOT_CONVERGED"]
+    assert photometric.light_flags(**{**nominal, "region_range_deg": {}}) == []
