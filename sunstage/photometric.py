@@ -502,12 +502,10 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
     )
     residual = samples.color - exposure[:, None, None] * diffuse
-    traced = not isinstance(per_region, bool)
-    if traced:  # one group per region either way; "global" puts every sample in the first
-        region = jnp.where(per_region, samples.region, 0)
-    else:
-        region = samples.region if per_region else jnp.zeros_like(samples.region)
-    groups = n_regions if traced or per_region else 1
+    # One group per region either way (so that a traced per_region needs no second
+    # program); "global" puts every sample in the first, and the others stay empty.
+    region = jnp.where(per_region, samples.region, 0)
+    groups = n_regions
     best_cost = jnp.full(groups, jnp.inf)
     best_k = jnp.zeros(groups)
     best_s = jnp.full(groups, grid[0])
@@ -528,12 +526,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, k, best_k)
         best_s = jnp.where(better, s, best_s)
-    if traced:
-        return jnp.where(per_region, best_k, best_k[0]), jnp.where(per_region, best_s, best_s[0])
-    if not per_region:
-        best_k = jnp.full(n_regions, best_k[0])
-        best_s = jnp.full(n_regions, best_s[0])
-    return best_k, best_s
+    return jnp.where(per_region, best_k, best_k[0]), jnp.where(per_region, best_s, best_s[0])
 
 
 @eqx.filter_jit
@@ -1253,6 +1246,7 @@ def _jackknife_sun_deg(
     if train.sum() < 2 * folds:
         return 0.0
     order = np.flatnonzero(train)
+    solve = LinearSolve.of(config)
     directions = []
     for fold in range(folds):
         keep = np.ones(n_frames, bool)
@@ -1269,7 +1263,7 @@ def _jackknife_sun_deg(
                 exposure,
                 weights,
                 damping,
-                LinearSolve.of(config),
+                solve,
             )
         directions.append(np.asarray(current.sun_direction, np.float64))
     directions = np.stack(directions)
