@@ -1181,12 +1181,18 @@ def save_coarse_fit(fit: CoarseFit, directory: Path, frame_indices=None) -> None
     )
 
 
+def median_skin_iou(metrics: dict) -> float | None:
+    """Return the median skin IoU against the masks in a coarse fit's ``metrics`` (its
+    metrics.json), or None where the fit measured none (no masks)."""
+    return (metrics.get("mask_iou") or {}).get("median")
+
+
 def geometry_flags(metrics: dict, config: CoarseConfig) -> list[str]:
-    """Return ``["POOR_GEOMETRY"]`` where the coarse fit's ``metrics`` (its metrics.json)
-    give a median skin IoU against the masks under ``config.poor_geometry_iou``, else ``[]``
-    (also where the fit measured no IoU: no masks). A silhouette that far off the masks
-    misplaces the skin the photometric stage reads, and its relit images are wrong there."""
-    iou = (metrics.get("mask_iou") or {}).get("median")
+    """Return ``["POOR_GEOMETRY"]`` where the coarse fit's ``metrics`` give a median skin IoU
+    (:func:`median_skin_iou`) under ``config.poor_geometry_iou``, else ``[]``. A silhouette
+    that far off the masks misplaces the skin the photometric stage reads, and its relit
+    images are wrong there."""
+    iou = median_skin_iou(metrics)
     return ["POOR_GEOMETRY"] if iou is not None and iou < config.poor_geometry_iou else []
 
 

@@ -70,7 +70,7 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     import json
     import time
 
-    from sunstage.coarse import geometry_flags, load_coarse_params
+    from sunstage.coarse import geometry_flags, load_coarse_params, median_skin_iou
     from sunstage.config import to_toml
     from sunstage.model_selection import select_model
     from sunstage.photometric import fit_inputs, neutral_vertices, photometric_fit
@@ -104,10 +104,9 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
         if coarse_record.get("seconds") is not None:
             timings["coarse"] = coarse_record["seconds"]
         geometry = geometry_flags(coarse_record, config.coarse)
-        iou = (coarse_record.get("mask_iou") or {}).get("median")
         fit = dataclasses.replace(fit, diagnostics={
             **fit.diagnostics, "flags": [*fit.diagnostics["flags"], *geometry],
-            "coarse_skin_iou_median": iou,
+            "coarse_skin_iou_median": median_skin_iou(coarse_record),
         })  # fmt: skip
     timings["photometric_total"] = round(time.perf_counter() - start, 3)
     timings["total"] = round(timings["photometric_total"] + timings.get("coarse", 0.0), 3)
