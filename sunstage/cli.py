@@ -10,7 +10,8 @@ from sunstage.errors import SunstageError
 from sunstage.xla_flags import prefer_fast_compilation, use_compilation_cache
 
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
-# subcommand and sets ``func`` (taking the parsed namespace, returning an exit code).
+# subcommand and sets ``func`` (taking the parsed namespace, returning an exit code); a
+# command that times its own compilations also sets ``compilation_cache=False``.
 COMMAND_MODULES = (
     "bench", "demo", "evaluate", "export", "fit", "model", "olat", "prepare", "relight", "synth",
     "view",
@@ -23,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sunstage",
         description="Relightable 3D faces from a selfie video filmed in sunlight.",
     )
+    parser.set_defaults(compilation_cache=True)  # sunstage.xla_flags.use_compilation_cache
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(f"sunstage.commands.{name}").register(subparsers)
@@ -33,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the process exit code."""
     prefer_fast_compilation()  # before anything starts JAX's backend
     args = build_parser().parse_args(argv)
-    if args.command != "bench":  # the benchmarks time fits as on a fresh machine (bench.run)
+    if args.compilation_cache:
         use_compilation_cache()
     try:
         return int(args.func(args) or 0)

@@ -27,7 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="results folder (default: bench/results in a source checkout, else "
         "./bench_results)",
     )  # fmt: skip
-    parser.set_defaults(func=run)
+    # The benchmarks time fits and compilations as on a fresh machine (bench.run).
+    parser.set_defaults(func=run, compilation_cache=False)
 
 
 def run(args: argparse.Namespace) -> int:

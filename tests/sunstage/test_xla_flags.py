@@ -108,3 +108,12 @@ def test_a_cache_already_set_up_is_kept_and_an_unwritable_one_is_skipped(tmp_pat
     blocker.write_text("")
     env[xla_flags.CACHE_VARIABLE] = str(blocker / "cache")
     assert _cache_in_use(env) == "None None"
+
+
+def test_every_command_but_the_benchmarks_uses_the_compilation_cache():
+    from sunstage.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["evaluate", "fit", "capture"]).compilation_cache
+    assert parser.parse_args(["fit", "capture", "--out", "out"]).compilation_cache
+    assert not parser.parse_args(["bench", "--quick"]).compilation_cache  # times compiling
