@@ -181,6 +181,13 @@ class PhotometricConfig:
     solver: Literal["alternating", "adam"] = "alternating"
     adam: PhotometricAdam = PhotometricAdam()
     samples_per_frame: int = 4096
+    # Samples per frame on the texture levels coarser than the finest (0: all of them):
+    # a 64² or 128² albedo and a two-parameter sun need far fewer than the finest level.
+    # Standard capture, photometric stage on one coarse fit, 4096 -> 1024: sun steps
+    # 32.7 -> 9.5 s, stage 193 -> 154 s wall, peak RSS 2.37 -> 1.86 GB; sun error 1.41 ->
+    # 1.33 deg, relighting 24.99 -> 24.99 dB, albedo SI-RMSE 0.079 -> 0.077 (2048: 1.41
+    # deg, 24.98 dB).
+    coarse_samples_per_frame: int = 1024
     texture_size: int = 256
     seed: int = 0
     # Sun direction: a search over this many directions (unshadowed, on a subsample), then
@@ -243,11 +250,18 @@ class PhotometricConfig:
     # The candidates' shadow maps (at most shadow_resolution): the options rank the same
     # with coarser shadows, which were 65% of a candidate's time at 256.
     select_shadow_resolution: int = 128
+    # At most this many frames: every held-out one and evenly spaced training frames
+    # (each candidate's cost is per frame, its shadow maps most of all).
+    select_frames: int = 100
     select_margin_db: float = 0.1
 
     def __post_init__(self):
         if self.samples_per_frame < 64 or self.search_samples_per_frame < 16:
             raise ConfigError("photometric.samples_per_frame must be >= 64 (search >= 16)")
+        if self.coarse_samples_per_frame and not 64 <= self.coarse_samples_per_frame:
+            raise ConfigError(
+                "photometric.coarse_samples_per_frame must be >= 64, or 0 for samples_per_frame"
+            )
         if self.texture_size not in (16, 32, 64, 128, 256, 512, 1024, 2048):
             raise ConfigError("photometric.texture_size must be a power of two, 16..2048")
         if self.texture_levels < 1 or self.sun_levels < 0:
@@ -284,6 +298,8 @@ class PhotometricConfig:
             )
         if self.select_shadow_resolution < 32:
             raise ConfigError("photometric.select_shadow_resolution must be >= 32")
+        if self.select_frames < 4:
+            raise ConfigError("photometric.select_frames must be >= 4")
         if self.select_texture_size not in (16, 32, 64, 128, 256):
             raise ConfigError("photometric.select_texture_size must be 16, 32, 64, 128 or 256")
 

@@ -7,7 +7,8 @@ held-out frame with its own exposure. A richer alternative (a later value in
 :data:`OPTIONS`) must beat the simpler one by ``select_margin_db`` to be chosen; options of
 equal size (``specular_model``) take the better score.
 
-The reduced problem keeps every frame but ``select_samples`` samples per frame, one texture
+The reduced problem keeps every held-out frame and evenly spaced training frames, up to
+``select_frames`` in all, ``select_samples`` samples per frame, one texture
 level of ``select_texture_size`` texels, ``select_alternations`` alternations and shadow
 maps of ``select_shadow_resolution`` texels: about a tenth of a full fit each, enough to
 rank the alternatives (measured in ``bench/photometric.py``), not to fit them. The
@@ -38,13 +39,26 @@ OPTIONS: dict[str, tuple] = {
 _SAME_SIZE = {"specular_model"}
 
 
+def selection_frames(train: np.ndarray, limit: int) -> np.ndarray:
+    """Return the indices of the frames the reduced problem keeps: every held-out frame,
+    and evenly spaced training frames up to ``limit`` frames in all."""
+    held_out, training = np.flatnonzero(~train), np.flatnonzero(train)
+    keep = max(limit - held_out.size, 1)
+    if training.size > keep:
+        training = training[np.unique(np.linspace(0, training.size - 1, keep).round().astype(int))]
+    return np.sort(np.concatenate([held_out, training]))
+
+
 def _reduced(inputs, config: PhotometricConfig):
     from sunstage.photometric import subsample
 
-    count = min(config.select_samples, inputs.samples.weight.shape[1])
+    frames = selection_frames(np.asarray(inputs.train), config.select_frames)
+    samples = jax.tree.map(lambda a: a[frames], inputs.samples)
+    count = min(config.select_samples, samples.weight.shape[1])
     search = min(config.search_samples_per_frame, 64, count)
-    small = dataclasses.replace(inputs, samples=subsample(inputs.samples, count),
-                                search=subsample(inputs.samples, search),
+    small = dataclasses.replace(inputs, verts=inputs.verts[frames], train=inputs.train[frames],
+                                samples=subsample(samples, count),
+                                search=subsample(samples, search),
                                 texture_size=config.select_texture_size)  # fmt: skip
     # One level, a small sun search and one sun step per alternation: the candidates share
     # everything but the option, so a rough fit ranks them.
@@ -121,6 +135,7 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
         "heldout_sample_psnr": scores,
         "margin_db": config.select_margin_db,
         "reduced": {
+            "frames": int(small.samples.weight.shape[0]),
             "samples_per_frame": small.samples.weight.shape[1],
             "texture_size": reduced.texture_size,
             "alternations": reduced.alternations,

@@ -22,6 +22,9 @@ direction starts from a search over a few hundred directions on a subsample, wit
 shadows. Displacement, last, is fitted by Adam through the shading normals. The robust
 weights are Cauchy's (IRLS), wider while the sun is free (``sun_robust_scale``): narrow
 weights trust most the samples the current sun already explains, which held it in place.
+The texture levels coarser than the finest use only the first ``coarse_samples_per_frame``
+of each frame's samples (they are in random order): a coarse albedo and a two-parameter
+sun need far fewer, and the sun's steps there were the costliest part of a fit.
 
 Where the paper ran Adam on everything for 4,000 epochs, each block here is exact for its
 subproblem, so a handful of alternations converge.
@@ -952,6 +955,11 @@ def photometric_fit(
     # full-resolution albedo it drifted by degrees as albedo and normals took up the shading
     # the geometry gets wrong); displacement is fitted on the finest level.
     levels = [max(16, size >> k) for k in reversed(range(config.texture_levels))]
+    # Fewer samples on the coarser levels (photometric.coarse_samples_per_frame): the first
+    # of every frame's samples, which are in random order.
+    available = samples.weight.shape[1]
+    coarse_count = min(config.coarse_samples_per_frame or available, available)
+    counts = [coarse_count] * (len(levels) - 1) + [available]
     iteration = 0
     first_level = 0
     if resumed is not None and "level" in resumed:
@@ -983,15 +991,25 @@ def photometric_fit(
         if level < first_level:
             continue
         finest = level == len(levels) - 1
+        count = counts[level]
+
+        def cut(per_sample, count=count):
+            """This level's part of an ``(N, M, ...)`` per-sample array."""
+            return per_sample if per_sample.shape[1] == count else per_sample[:, :count]
+
+        level_samples = jax.tree.map(cut, samples)
+        level_weight = cut(weight)
         albedo = jax.image.resize(reflectance.albedo, (level_size, level_size, 3), "linear")
         reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
         scale = _robust_scale(config, level)
-        if level > 0 and scale != _robust_scale(config, level - 1):
-            # The weights so far are the wider scale's: the first alternation at the
-            # narrower one starts from its own (a resumed fit does the same).
-            _, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                            scale, lobe)  # fmt: skip
-            robust = _robust_weights(pred - samples.color, weight, scale)
+        if iteration == 0:
+            robust = level_weight  # nothing fitted yet
+        elif robust.shape[1] != count or scale != _robust_scale(config, level - 1):
+            # The weights so far are other samples' or the wider scale's: the first
+            # alternation here starts from its own (a resumed fit does the same).
+            _, pred = _cost(level_samples, cut(normal), reflectance, lighting, cut(visibility),
+                            exposure, level_weight, scale, lobe)  # fmt: skip
+            robust = _robust_weights(pred - level_samples.color, level_weight, scale)
         previous_cost = math.inf
         converged = False
         for _ in range(config.alternations):
@@ -1000,14 +1018,14 @@ def photometric_fit(
             kept = (reflectance, lighting, exposure, observed, normal, visibility, robust,
                     opt_state, damping)  # fmt: skip
             reflectance, lighting, exposure, observed = timed(
-                "linear_blocks", _linear_blocks, samples, normal, reflectance, lighting, visibility,
-                exposure, robust, train, solve, n_regions, config.shininess_grid, per_region,
-                fit_exposure,
+                "linear_blocks", _linear_blocks, level_samples, cut(normal), reflectance,
+                lighting, cut(visibility), exposure, robust, train, solve, n_regions,
+                config.shininess_grid, per_region, fit_exposure,
             )  # fmt: skip
             # Displacement: a few Adam steps per alternation through the shading normals, so
             # that the sun direction is estimated on corrected normals (the coarse mesh's normals
             # are off by degrees, which biases the direction).
-            if use_displacement and finest:
+            if use_displacement and finest:  # every sample: count is the whole set
                 albedo_px, k_s_px, s_px = _px(reflectance, samples)
                 d, opt_state, _ = timed(
                     "displacement", _displacement_steps, reflectance.displacement, opt_state,
@@ -1021,12 +1039,12 @@ def photometric_fit(
             sun_before = lighting.sun_direction
             for _ in range(config.sun_steps if level < config.sun_levels else 0):
                 lighting, reflectance, damping = timed(
-                    "sun_steps", _damped_sun_step, samples, normal, reflectance, lighting,
-                    visibility, exposure, robust, damping, solve,
+                    "sun_steps", _damped_sun_step, level_samples, cut(normal), reflectance,
+                    lighting, cut(visibility), exposure, robust, damping, solve,
                 )  # fmt: skip
             visibility = timed("shadows", shadows, lighting.sun_direction)
-            cost, pred = _cost(samples, normal, reflectance, lighting, visibility, exposure, weight,
-                               scale, lobe)  # fmt: skip
+            cost, pred = _cost(level_samples, cut(normal), reflectance, lighting, cut(visibility),
+                               exposure, level_weight, scale, lobe)  # fmt: skip
             state_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in
                                jax.tree.leaves((reflectance, lighting, exposure)))  # fmt: skip
             if not (math.isfinite(cost) and state_finite):
@@ -1046,9 +1064,9 @@ def photometric_fit(
                 report(f"alternation {iteration + 1}: a non-finite step was undone", None, None)
                 iteration += 1
                 break
-            robust = _robust_weights(pred - samples.color, weight, scale)
+            robust = _robust_weights(pred - level_samples.color, level_weight, scale)
             history.append({"stage": "alternation", "level": level_size, "iteration": iteration,
-                            "cost": cost,
+                            "samples_per_frame": count, "cost": cost,
                             "seconds": time.perf_counter() - start,
                             "sun_direction": np.asarray(lighting.sun_direction).tolist(),
                             "sun_free": level < config.sun_levels and config.sun_steps > 0,

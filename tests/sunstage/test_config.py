@@ -21,6 +21,7 @@ def test_default_config_loads_and_round_trips(tmp_path):
         ("[coarse.solver]\nmax_steps = 'many'\n", "coarse.solver.max_steps must be an integer"),
         ("[coarse]\njawline_weight = true\n", "coarse.jawline_weight must be a number"),
         ("[coarse.solver]\nmax_steps = 0\n", "max_steps must be at least 1"),
+        ("[photometric]\ncoarse_samples_per_frame = 10\n", "coarse_samples_per_frame must be"),
         ("typo = 3\n", "valid keys here: name, coarse"),
         ("[coarse\n", "not valid TOML"),
     ],

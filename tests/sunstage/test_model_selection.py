@@ -108,3 +108,29 @@ def test_per_frame_exposure_is_chosen_when_the_capture_has_it(tmp_path_factory, 
     scores = record["heldout_sample_psnr"]["exposure"]
     assert record["chosen"] == {"exposure": True}, scores
     assert scores["true"] > scores["false"] + config.select_margin_db
+
+
+def test_the_reduced_problem_keeps_every_held_out_frame_and_spreads_the_training_ones(
+    monkeypatch,
+):
+    train = np.ones(200, bool)
+    train[9::10] = False
+    kept = model_selection.selection_frames(train, 100)
+    assert kept.size == 100 and set(np.flatnonzero(~train)) <= set(kept)
+    training = kept[train[kept]]
+    assert training[0] == 0 and training[-1] == 198  # the whole capture, evenly
+    assert np.max(np.diff(training)) <= 4  # 180 training frames, 80 kept
+    np.testing.assert_array_equal(model_selection.selection_frames(train, 500), np.arange(200))
+    # The candidates see those frames only: here 4 held out and 4 of the 8 training frames.
+    shapes = set()
+
+    def fake_fit(inputs, faces, config, scores_only=False, traced_options=False):
+        shapes.add(
+            (inputs.samples.weight.shape[0], inputs.verts.shape[0], int(np.sum(~inputs.train)))
+        )
+        return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": 20.0})
+
+    monkeypatch.setattr(photometric, "photometric_fit", fake_fit)
+    config = PhotometricConfig(select=("exposure",), holdout_every=3, select_frames=8)
+    _, record = model_selection.select_model(_fake_inputs(), np.zeros((1, 3), np.int32), config)
+    assert shapes == {(8, 8, 4)} and record["reduced"]["frames"] == 8

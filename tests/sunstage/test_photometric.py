@@ -65,13 +65,17 @@ def test_an_overcast_capture_is_flagged(tmp_path_factory, model):
 
 def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     """Same inputs and seed give the same fit, whether or not it was stopped and resumed;
-    the second level is past the sun's, so it is also the change of robust scale."""
+    the second level is past the sun's and has every sample, so it is also the change of
+    robust scale and of sample count."""
     config = PhotometricConfig(
-        **{**SMALL.__dict__, "alternations": 1, "sun_levels": 1, "sun_robust_scale": 0.5}
-    )
+        **{**SMALL.__dict__, "alternations": 1, "sun_levels": 1, "sun_robust_scale": 0.5,
+           "coarse_samples_per_frame": 256}
+    )  # fmt: skip
     inputs, _ = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
     reference = photometric.photometric_fit(inputs, faces, config)
+    # The coarse level fits the first 256 samples of each frame, the finest all 1024.
+    assert [h["samples_per_frame"] for h in reference.history] == [256, 1024]
 
     class Stop(Exception):
         pass
