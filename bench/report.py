@@ -69,9 +69,16 @@ def _speed_accuracy(result: dict) -> list[str]:
         )
     lines += [
         "",
-        f"The paper's schedule takes {result['paper_over_default_time']}× the default's time; "
-        f"the default's relighting PSNR is {result['default_minus_paper_relight_psnr']:+.2f} dB "
-        "against the shortened paper run's.",
+        f"The paper's schedule takes {result['paper_over_default_time']}× the default's time"
+        + (
+            f" ({result['paper_over_default_warm_time']}× with the compilation cache warm, "
+            "as every fit after a machine's first runs)"
+            if "paper_over_default_warm_time" in result
+            else ""
+        )
+        + f"; the default's relighting PSNR is "
+        f"{result['default_minus_paper_relight_psnr']:+.2f} dB against the shortened paper "
+        "run's.",
     ]
     return lines
 

@@ -16,6 +16,13 @@ marked as such, which is not what 4,000 epochs would reach.
 Each fit runs in its own process (wall time and peak RSS are its own) and is kept: a rerun
 repeats only the fits that did not finish (delete ``speed_accuracy_runs/`` to start over).
 Writes ``speed_accuracy.json`` and ``speed_accuracy.png``.
+
+Every fit compiles its programs, as a machine's first fit does. ``default`` runs twice: cold,
+writing a compilation cache of its own (``speed_accuracy_runs/compile_cache``, emptied
+first), and again with that cache warm, as every later fit on the machine runs
+(``sunstage fit`` keeps one by default). The paper's extrapolated time counts no
+compilation (per-epoch differences), so the warm ratio is the like-for-like one; both are
+reported.
 """
 
 from __future__ import annotations
@@ -39,12 +46,13 @@ RUNS = "speed_accuracy_runs"  # one folder per fit, kept between runs
 
 def _fit(
     capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str,
-    launcher: tuple[str, ...] = ("sunstage.cli",),
+    launcher: tuple[str, ...] = ("sunstage.cli",), env: dict | None = None,
 ) -> tuple[float, float]:  # fmt: skip
     """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``.
 
-    ``launcher``: the module (and its leading arguments) that runs the CLI. Resumable: a
-    run that finished before (``out/run.json``) is not repeated."""
+    ``launcher``: the module (and its leading arguments) that runs the CLI; ``env``: extra
+    environment variables. Resumable: a run that finished before (``out/run.json``) is not
+    repeated."""
     done = out / "run.json"
     if done.is_file():
         record = json.loads(done.read_text())
@@ -52,7 +60,7 @@ def _fit(
     command = [sys.executable, "-m", *launcher, "fit", str(capture), "--out", str(out),
                "--config", config, *extra]  # fmt: skip
     start = time.perf_counter()
-    process = subprocess.Popen(command)
+    process = subprocess.Popen(command, env={**os.environ, **(env or {})})
     _, status, usage = os.wait4(process.pid, 0)
     process.returncode = os.waitstatus_to_exitcode(status)
     if process.returncode != 0:
@@ -110,7 +118,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
     from bench.coarse import _capture
     from sunstage.io import write_json
-    from sunstage.xla_flags import compilation_cache_folder
+    from sunstage.xla_flags import CACHE_VARIABLE, compilation_cache_folder
 
     out_dir = pathlib.Path(out_dir)
     capture = _capture(quick, out_dir)
@@ -119,11 +127,23 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work = out_dir / RUNS
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
+    own_cache = work / "compile_cache"
     for name in CONFIGS:
         fit_dir = work / name
-        wall, rss = _fit(capture, fit_dir, name, "--restart")
+        env = None
+        if name == "default":
+            if not (fit_dir / "run.json").is_file():
+                shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
+            env = {CACHE_VARIABLE: str(own_cache)}
+        wall, rss = _fit(capture, fit_dir, name, "--restart", env=env)
         rows[name] = {"wall_s": round(wall, 1), "peak_rss_gb": rss,
                       **_scores(fit_dir, capture, truth_sun)}  # fmt: skip
+    # The same fit again, every program in the cache the cold one wrote.
+    warm_dir = work / "default_warm"
+    wall, rss = _fit(capture, warm_dir, "default", "--restart",
+                     env={CACHE_VARIABLE: str(own_cache)})  # fmt: skip
+    rows["default_warm"] = {"wall_s": round(wall, 1), "peak_rss_gb": rss,
+                            **_scores(warm_dir, capture, truth_sun)}  # fmt: skip
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
     coarse_epochs = (2, 6) if quick else PAPER_COARSE_EPOCHS
@@ -168,10 +188,12 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "benchmark": "speed_accuracy",
         "quick": quick,
         "capture": capture.name,
-        # None: every fit compiled its programs, as on a fresh machine (bench.run's default).
+        # None: every fit but default_warm compiled its programs, as on a fresh machine
+        # (bench.run's default).
         "compile_cache": None if cache is None else str(cache),
         "configs": rows,
         "paper_over_default_time": round(full_s / default_s, 1),
+        "paper_over_default_warm_time": round(full_s / rows["default_warm"]["wall_s"], 1),
         "default_minus_paper_relight_psnr": round(
             rows["default"]["relight_psnr_aligned"] - paper["relight_psnr_aligned"], 3
         ),
@@ -196,7 +218,8 @@ def _chart(result: dict, path: pathlib.Path) -> None:
         seconds = row["full_schedule_s_extrapolated"] if paper else row["wall_s"]
         style = {"marker": "s" if paper else "o", "markersize": 8, "color": f"C{index}",
                  "fillstyle": "none" if paper else "full"}  # fmt: skip
-        label = f"paper ({row['epochs_run']} epochs run, time extrapolated)" if paper else name
+        label = {"paper": f"paper ({row.get('epochs_run')} epochs run, time extrapolated)",
+                 "default_warm": "default, compilation cache warm"}.get(name, name)  # fmt: skip
         left.plot([seconds], [row["relight_psnr_aligned"]], linestyle="", label=label, **style)
         right.plot([seconds], [row["sun_error_deg"]], linestyle="", label=label, **style)
         if not paper:
