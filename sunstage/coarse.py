@@ -500,7 +500,7 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases,
     outline_scale = jnp.where(valid, scale.reshape(-1)[pixels], 0.0)
     # The outline pixels' values depend only on the endpoints of the edges they blend
     # across: their positions' derivatives are written out (the model is linear in
-    # identity and expression), and pushed through the blend one parameter at a time.
+    # identity and expression) and chained with the blend's derivative in its endpoints.
     # Forward mode through the vertices would multiply the bases by one-hot tangents.
     edges = pixel_edges(fragments, pos_h, faces, neighbors, pixels)
     # Most pair slots do not blend; their endpoints (any vertex: their weight is constant)
@@ -519,11 +519,22 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases,
     def blended(first, second):
         return outline_scale * blend_pixel_edges(edges, hard, first, second)[:, 0]
 
-    def column(vertex_tangent):  # (U, 3): the distinct endpoints' motion along one parameter
-        tangent = vertex_tangent[inverse.reshape(endpoints.shape)]  # (2, M, 4, 3)
-        return jax.jvp(blended, (first, second), (tangent[0], tangent[1]))[1]
+    # A pixel's value depends only on its own four pairs' endpoints (M, 4, 3): its
+    # derivative in each of those 12 coordinates, for every pixel at once, is one
+    # directional derivative along the same coordinate of every pixel (12 probes per end),
+    # instead of one per parameter (~140) through the whole blend.
+    probes = jnp.eye(12, dtype=first.dtype).reshape(12, 1, 4, 3)
+    none = jnp.zeros_like(first)
 
-    jac = jax.vmap(column, in_axes=2, out_axes=1)(derivative)
+    def along(tangent_first, tangent_second):
+        return jax.jvp(blended, (first, second), (tangent_first, tangent_second))[1]  # (M,)
+
+    d_first = jax.vmap(lambda p: along(jnp.broadcast_to(p, first.shape), none))(probes)
+    d_second = jax.vmap(lambda p: along(none, jnp.broadcast_to(p, second.shape)))(probes)
+    tangent = derivative[inverse.reshape(endpoints.shape)]  # (2, M, 4, 3, P + S)
+    tangent = tangent.reshape(2, tangent.shape[1], 12, -1)
+    # A product and a sum, not an einsum: XLA:CPU runs that as M tiny batched products.
+    jac = jnp.sum(d_first.T[..., None] * tangent[0] + d_second.T[..., None] * tangent[1], axis=1)
     jac_x, jac_s = jac[:, : frame_flat.shape[0]], jac[:, frame_flat.shape[0] :]
     r = jnp.where(valid, residual.reshape(-1)[pixels], 0.0)
     blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
