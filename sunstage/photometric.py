@@ -449,25 +449,27 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     a clamped cosine is mostly low-frequency, so without it the sky's bands take up part
     of the sun, and the sun's colour against the sky's is lost.
     """
-    sun_colour = config.sun_colour
     cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px, config.specular_model)
-    sun_col = visibility[..., None] * (
-        albedo_px / math.pi * cos_l[..., None] + (k_s_px * lobe)[..., None]
-    )  # (N, M, 3)
     band = jnp.asarray(_SH_BAND, normal.dtype)
-    basis = sh9_basis(normal) * band[None, None, :]  # (N, M, 9)
-    sky_cols = albedo_px[..., None, :] / math.pi * basis[..., :, None]  # (N, M, 9, 3)
-    e = exposure[:, None, None]
-    # Per channel c: columns [e sun_col_c, e sky_cols_kc], unknowns [E_c, L_kc].
-    cols = jnp.concatenate([(e * sun_col)[..., None, :], e[..., None] * sky_cols], axis=-2)
-    a = cols.reshape(-1, 10, 3)
-    weighted = a * robust.reshape(-1, 1, 1)
-    gram = jnp.einsum("pic,pjc->cij", weighted, a)  # (3, 10, 10)
-    rhs = jnp.einsum("pic,pc->ci", weighted, samples.color.reshape(-1, 3))
+    basis = (sh9_basis(normal) * band[None, None, :]).reshape(-1, 9)  # (P, 9)
+    e = exposure[:, None]
+    w = robust.reshape(-1, 1)
+    grams, rhss = [], []
+    # Per channel c, unknowns [E_c, L_kc]: the columns are e V (rho_c cos_l / pi + k_s lobe)
+    # and e rho_c / pi Y_k. One (P, 10) matrix per channel: the interleaved (P, 10, 3)
+    # einsum took 1.4x as long on XLA:CPU.
+    for c in range(3):
+        diffuse = e * albedo_px[..., c] / math.pi
+        sun = (diffuse * cos_l + e * k_s_px * lobe) * visibility
+        cols = jnp.concatenate([sun.reshape(-1, 1), diffuse.reshape(-1, 1) * basis], axis=-1)
+        weighted = cols * w
+        grams.append(weighted.T @ cols)
+        rhss.append(weighted.T @ samples.color[..., c].reshape(-1))
+    gram, rhs = jnp.stack(grams), jnp.stack(rhss)  # (3, 10, 10), (3, 10)
     # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
     scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
     ridge = jnp.diag(jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype))[None] * scale
-    return _branch(sun_colour, _coloured_sun, _grey_sun, gram, rhs, ridge)
+    return _branch(config.sun_colour, _coloured_sun, _grey_sun, gram, rhs, ridge)
 
 
 def _coloured_sun(gram, rhs, ridge):

@@ -181,6 +181,9 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
         state = jax.tree.unflatten(jax.tree.structure(state), moments)
         first_epoch = int(resumed["epoch"])
         history = list(json.loads(str(resumed["history"])))
+        # The interrupted run's budget: one computed afresh for the resumed sun could
+        # differ, and compile the epoch again.
+        shadows.budget = int(resumed.get("shadow_budget", 0))
         report(f"resumed the paper schedule at epoch {first_epoch}", None, None)
     base_rates = _rates(params, config)
     verts = jnp.asarray(inputs.verts)
@@ -189,7 +192,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
     tick = time.perf_counter()
     loss = math.nan
     for epoch in range(first_epoch, schedule.epochs):
-        if epoch % 50 == 0 or epoch == first_epoch:
+        if epoch % 50 == 0 or shadows.budget == 0:
             # Shadow-map tile budget for the sun as it moves (compiles again if it grows).
             shadows.ensure_budget(lighting_of(params).sun_direction)
         decay = 0.1 ** (epoch // schedule.decay_every)
@@ -219,6 +222,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
         if saver and (done % schedule.checkpoint_every == 0):
             saver.save({
                 "search_costs": search_costs, "epoch": done, "history": json.dumps(history),
+                "shadow_budget": shadows.budget,
                 **{f"param_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(params))},
                 **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(state))},
             })  # fmt: skip
