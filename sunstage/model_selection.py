@@ -53,12 +53,12 @@ def _reduced(inputs, config: PhotometricConfig):
     from sunstage.photometric import subsample
 
     frames = selection_frames(np.asarray(inputs.train), config.select_frames)
-    samples = jax.tree.map(lambda a: a[frames], inputs.samples)
-    count = min(config.select_samples, samples.weight.shape[1])
+    count = min(config.select_samples, inputs.samples.weight.shape[1])
     search = min(config.search_samples_per_frame, 64, count)
+    # The kept frames of the first `count` samples (a copy of only what the candidates use).
+    samples = jax.tree.map(lambda a: a[frames], subsample(inputs.samples, count))
     small = dataclasses.replace(inputs, verts=inputs.verts[frames], train=inputs.train[frames],
-                                samples=subsample(samples, count),
-                                search=subsample(samples, search),
+                                samples=samples, search=subsample(samples, search),
                                 texture_size=config.select_texture_size)  # fmt: skip
     # One level, a small sun search and one sun step per alternation: the candidates share
     # everything but the option, so a rough fit ranks them.
