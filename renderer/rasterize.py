@@ -140,14 +140,12 @@ def rasterize(
     differentiable with respect to ``pos_h`` and ``depth``. Empty pixels, degenerate
     triangles and vertices behind the camera give finite values and finite gradients.
     """
-    height, width = resolution
     faces = jnp.asarray(faces, dtype=jnp.int32)
-    tri_id, overflow = _visibility(
-        jax.lax.stop_gradient(pos_h),
-        jax.lax.stop_gradient(depth),
+    tri_id, overflow = visible_triangles(
+        pos_h,
+        depth,
         faces,
-        height,
-        width,
+        resolution,
         tile=tile,
         max_tiles=max_tiles,
         near=near,
@@ -155,6 +153,36 @@ def rasterize(
     )
     bary, interpolated_depth = _barycentrics(pos_h, depth, faces, tri_id)
     return Fragments(tri_id, bary, interpolated_depth, overflow)
+
+
+def visible_triangles(
+    pos_h: Float[Array, "V 3"],
+    depth: Float[Array, " V"],
+    faces: Int[Array, "F 3"],
+    resolution: tuple[int, int],
+    *,
+    tile: int = 4,
+    max_tiles: int | None = None,
+    near: float = 1e-4,
+    cull_backfaces: bool = False,
+) -> tuple[Int[Array, "H W"], Bool[Array, ""]]:
+    """Return ``(triangle_id (H, W), overflow)``: :func:`rasterize`'s visibility alone.
+
+    For callers that need no barycentrics (e.g. a shadow map, whose depth is affine in the
+    pixel). Arguments as for :func:`rasterize`; nothing here carries a gradient.
+    """
+    height, width = resolution
+    return _visibility(
+        jax.lax.stop_gradient(pos_h),
+        jax.lax.stop_gradient(depth),
+        jnp.asarray(faces, dtype=jnp.int32),
+        height,
+        width,
+        tile=tile,
+        max_tiles=max_tiles,
+        near=near,
+        cull_backfaces=cull_backfaces,
+    )
 
 
 def tile_count(

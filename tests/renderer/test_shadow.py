@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from renderer.camera import light_camera
 from renderer.geometry import triangle_neighbors
-from renderer.rasterize import tile_count
+from renderer.rasterize import rasterize, tile_count
 from renderer.shadow import bounding_sphere, shadow_map, sun_visibility
 
 HALF, HEIGHT, THICKNESS = 0.05, 0.08, 0.004
@@ -135,3 +136,32 @@ def test_sun_direction_gradient_through_the_shadow_edge():
     ) / (2 * step)
     analytic = float(grad @ direction)
     assert abs(numeric - analytic) < 0.1 * abs(numeric), (numeric, analytic)
+
+
+def test_map_depth_and_its_gradient_match_the_rasterized_depth():
+    # The map's depth comes from one plane per triangle (orthographic depth is affine in the
+    # pixel); the rasterizer's perspective-correct interpolation is the reference. The
+    # ground's two triangles span the whole map, the slab's are a few texels.
+    verts, faces = _scene()
+    sun = _sun(55, 25)
+    resolution = 96
+    cotangent = jnp.asarray(np.random.default_rng(1).normal(size=(resolution, resolution)))
+
+    def planar(verts):
+        return shadow_map(verts, faces, sun, resolution=resolution).depth
+
+    def rasterized(verts):
+        center, radius = bounding_sphere(verts)
+        camera = light_camera(sun, jax.lax.stop_gradient(center), jax.lax.stop_gradient(radius),
+                              resolution)  # fmt: skip
+        pos_h, depth = camera.project(verts)
+        fragments = rasterize(pos_h, depth, faces, (resolution, resolution))
+        return jnp.where(fragments.mask, fragments.depth, 4.0 * jax.lax.stop_gradient(radius))
+
+    ours, ours_vjp = jax.vjp(planar, verts)
+    reference, reference_vjp = jax.vjp(rasterized, verts)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), atol=2e-6)
+    (gradient,) = ours_vjp(cotangent.astype(ours.dtype))
+    (expected,) = reference_vjp(cotangent.astype(reference.dtype))
+    scale = float(jnp.max(jnp.abs(expected)))
+    np.testing.assert_allclose(np.asarray(gradient), np.asarray(expected), atol=1e-4 * scale)
