@@ -1,9 +1,11 @@
 """Benchmark one rendered frame, forward and backward, against Mitsuba 3 on the same scene.
 
 The frame is what a photometric fit evaluates per view: project -> ``rasterize`` (back faces
-culled, a static tile budget) -> interpolate normals, positions and UVs -> albedo texture
-lookup -> Blinn-Phong sun (x soft shadow from a 256² ``shadow_map`` in the shadow variant)
-+ SH9 sky -> ``antialias`` -> L2 loss against a target image. The backward pass is the
+culled, a static tile budget) -> the covered pixels as a list (``covered_pixels``, a static
+budget: the empty ones are more than half the frame) -> interpolate normals, positions and
+UVs -> albedo texture lookup -> Blinn-Phong sun (x soft shadow from a 256² ``shadow_map`` in
+the shadow variant) + SH9 sky -> back into the image (``scatter_pixels``) -> ``antialias``
+-> L2 loss against a target image. The backward pass is the
 gradient with respect to the vertices, the sun direction and the 256² albedo texture.
 
 Meshes are head-sized (16 x 22 x 20 cm ellipsoids with a face bulge, UV spheres of ~9k and
@@ -101,6 +103,7 @@ def _frame_loss(
     target,
     *,
     budget,
+    pixel_budget,
     shadow_budget,
 ):
     """Return the L2 loss of one rendered frame against ``target`` (see the module docstring)."""
@@ -109,14 +112,15 @@ def _frame_loss(
     from renderer.antialias import antialias
     from renderer.geometry import safe_normalize, vertex_normals
     from renderer.interpolate import interpolate, sample_texture
-    from renderer.rasterize import rasterize
+    from renderer.rasterize import covered_pixels, rasterize, scatter_pixels
     from renderer.shading import blinn_phong, sh9_irradiance
     from renderer.shadow import shadow_map, sun_visibility
 
     pos_h, depth = camera.project(verts)
-    fragments = rasterize(
+    image_fragments = rasterize(
         pos_h, depth, faces, camera.resolution, cull_backfaces=True, max_tiles=budget
     )
+    pixels, fragments = covered_pixels(image_fragments, pos_h, depth, faces, pixel_budget)
     normal = safe_normalize(interpolate(vertex_normals(verts, faces), fragments, faces))
     points = interpolate(verts, fragments, faces)
     albedo = sample_texture(albedo_texture, interpolate(uvs, fragments, faces))
@@ -124,12 +128,12 @@ def _frame_loss(
     shape = normal.shape
     diffuse, specular = blinn_phong(
         albedo,
-        jnp.broadcast_to(k_s, shape[:2]),
-        jnp.broadcast_to(shininess, shape[:2]),
+        jnp.broadcast_to(k_s, shape[:1]),
+        jnp.broadcast_to(shininess, shape[:1]),
         normal,
         camera.view_directions(points),
-        jnp.broadcast_to(light[None, None, :], shape),
-        jnp.broadcast_to(sun_rgb[None, None, :], shape),
+        jnp.broadcast_to(light[None, :], shape),
+        jnp.broadcast_to(sun_rgb[None, :], shape),
     )
     sun = diffuse + specular
     if shadow_budget is not None:
@@ -146,7 +150,8 @@ def _frame_loss(
         sun = sun * sun_visibility(points, shadow)[..., None]
     sky = albedo / math.pi * sh9_irradiance(sh9, normal)
     color = jnp.where(fragments.mask[..., None], sun + sky, 0.0)
-    color = antialias(color, fragments, pos_h, faces, neighbors)
+    color = scatter_pixels(color, pixels, camera.resolution)
+    color = antialias(color, image_fragments, pos_h, faces, neighbors)
     return jnp.mean((color - target) ** 2)
 
 
@@ -195,6 +200,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     light_pos_h, _ = light.project(verts)
     budgets = {
         "budget": _budget(pos_h, faces_np, camera.resolution),
+        "pixel_budget": _pixel_budget(verts, faces, camera),
         "shadow_budget": _budget(light_pos_h, faces_np, light.resolution),
     }
     args = (
@@ -216,7 +222,12 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     results = []
     for variant in VARIANTS:
         shadow_budget = budgets["shadow_budget"] if variant.endswith("shadow") else None
-        loss = functools.partial(_frame_loss, budget=budgets["budget"], shadow_budget=shadow_budget)
+        loss = functools.partial(
+            _frame_loss,
+            budget=budgets["budget"],
+            pixel_budget=budgets["pixel_budget"],
+            shadow_budget=shadow_budget,
+        )
         if variant == "forward":
             fn = jax.jit(loss)
         else:
@@ -233,6 +244,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
                 "repeats": repeats,
                 "compile_s": round(compile_s, 2),
                 "tile_budget": budgets["budget"],
+                "pixel_budget": budgets["pixel_budget"],
                 "shadow_tile_budget": shadow_budget,
             }
         )
@@ -243,14 +255,24 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     return results
 
 
-def _overflow(verts, faces, camera, light, budgets) -> bool:
-    """Return whether either tile budget overflowed for this scene (it must not)."""
+def _pixel_budget(verts, faces, camera) -> int:
+    """Return a static covered-pixel budget: the exact count + 10%."""
     from renderer.rasterize import rasterize
+
+    pos_h, depth = camera.project(verts)
+    covered = int(rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True).mask.sum())
+    return int(1.1 * covered) + 256
+
+
+def _overflow(verts, faces, camera, light, budgets) -> bool:
+    """Return whether any budget overflowed for this scene (none may)."""
+    from renderer.rasterize import covered_pixels, rasterize
 
     pos_h, depth = camera.project(verts)
     main = rasterize(
         pos_h, depth, faces, camera.resolution, cull_backfaces=True, max_tiles=budgets["budget"]
     )
+    _, listed = covered_pixels(main, pos_h, depth, faces, budgets["pixel_budget"])
     light_pos_h, light_depth = light.project(verts)
     shadow = rasterize(
         light_pos_h,
@@ -260,7 +282,7 @@ def _overflow(verts, faces, camera, light, budgets) -> bool:
         cull_backfaces=True,
         max_tiles=budgets["shadow_budget"],
     )
-    return bool(main.overflow) or bool(shadow.overflow)
+    return bool(listed.overflow) or bool(shadow.overflow)
 
 
 def _mitsuba(mesh_name, resolution, spp, repeats) -> dict:

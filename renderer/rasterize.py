@@ -36,6 +36,10 @@ EMPTY_DEPTH = 0.0
 class Fragments(eqx.Module):
     """What each pixel of one view sees.
 
+    The pixel axes are ``(H, W)`` for an image, as :func:`rasterize` returns them, or
+    ``(M,)`` for a list of pixels (:func:`covered_pixels`); the functions that read
+    fragments (interpolation, shading) take either.
+
     Attributes:
         triangle_id: ``(H, W)`` int32 index into ``faces``; -1 where no triangle covers the
             pixel centre. Piecewise constant, carries no gradient.
@@ -324,9 +328,54 @@ def _round_up(n: int) -> int:
     return -(-n // step) * step
 
 
-def _barycentrics(pos_h, depth, faces, tri_id):
-    """Return differentiable ``(barycentrics (H, W, 3), depth (H, W))`` of each pixel centre."""
-    height, width = tri_id.shape
+def covered_pixels(
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    depth: Float[Array, " V"],
+    faces: Int[Array, "F 3"],
+    max_pixels: int,
+) -> tuple[Int[Array, " M"], Fragments]:
+    """Return ``(pixels, listed)``: the covered pixels of an image's fragments as a list.
+
+    ``pixels`` are ``(M,)`` flat indices ``row * W + col`` in row-major order; ``listed``
+    holds their fragments as ``(M,)`` arrays, with barycentrics and depth differentiable in
+    ``pos_h`` and ``depth`` (the arguments ``fragments`` were rasterized from). Shading the
+    list instead of the image skips the empty pixels (more than half of a head's frame);
+    :func:`scatter_pixels` puts the shaded values back. ``M = max_pixels`` is static: unused
+    slots hold pixel ``H * W`` (past the image, dropped by the scatter) and triangle -1, and
+    ``listed.overflow`` is also set when more pixels are covered than fit.
+    """
+    height, width = fragments.triangle_id.shape
+    flat = fragments.triangle_id.reshape(-1)
+    covered = flat >= 0
+    (pixels,) = jnp.nonzero(covered, size=max_pixels, fill_value=height * width)
+    used = pixels < height * width
+    triangle_id = jnp.where(used, flat[jnp.minimum(pixels, height * width - 1)], -1)
+    centres = (
+        (pixels % width).astype(pos_h.dtype) + 0.5,
+        (pixels // width).astype(pos_h.dtype) + 0.5,
+    )
+    bary, interpolated_depth = _barycentrics(pos_h, depth, faces, triangle_id, centres)
+    overflow = fragments.overflow | (jnp.sum(covered) > max_pixels)
+    return pixels, Fragments(triangle_id, bary, interpolated_depth, overflow)
+
+
+def scatter_pixels(
+    values: Float[Array, "M C"], pixels: Int[Array, " M"], resolution: tuple[int, int]
+) -> Float[Array, "H W C"]:
+    """Return an ``(H, W, C)`` image holding ``values`` at the flat ``pixels`` of
+    :func:`covered_pixels` and zeros elsewhere (slots past the image are dropped)."""
+    height, width = resolution
+    image = jnp.zeros((height * width, values.shape[-1]), values.dtype)
+    return image.at[pixels].set(values, mode="drop").reshape(height, width, -1)
+
+
+def _barycentrics(pos_h, depth, faces, tri_id, centres=None):
+    """Return differentiable ``(barycentrics (..., 3), depth (...))`` of pixel centres.
+
+    ``tri_id`` is an ``(H, W)`` image, or any shape with ``centres = (x, y)`` the pixel
+    centres (in pixels) of its entries.
+    """
     covered = tri_id >= 0
     safe_id = jnp.where(covered, tri_id, 0)
     # One row per triangle (its corners' u w, v w, w and depth), gathered once per pixel:
@@ -335,8 +384,12 @@ def _barycentrics(pos_h, depth, faces, tri_id):
     rows_of_pixels = table[safe_id]  # (H, W, 12)
     # Corner k's u w, v w, w and depth are columns 4 k .. 4 k + 3, taken as (H, W) planes.
     x, y, w, d = ([rows_of_pixels[..., 4 * k + c] for k in range(3)] for c in range(4))
-    cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
-    rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
+    if centres is None:
+        height, width = tri_id.shape
+        cols = jnp.arange(width, dtype=pos_h.dtype)[None, :] + 0.5
+        rows = jnp.arange(height, dtype=pos_h.dtype)[:, None] + 0.5
+    else:
+        cols, rows = centres
     # Move the origin to the pixel centre, q_i = (x_i - u w_i, y_i - v w_i): then the edge
     # functions are 2x2 determinants of small numbers instead of cancelling products of
     # large ones, which keeps float32 barycentrics accurate on triangles hundreds of px wide.

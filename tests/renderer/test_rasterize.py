@@ -7,7 +7,8 @@ import pytest
 import trimesh
 
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
-from renderer.rasterize import rasterize, tile_count
+from renderer.interpolate import interpolate
+from renderer.rasterize import covered_pixels, rasterize, scatter_pixels, tile_count
 from tests.renderer.reference import jit_rasterize, rasterize_reference
 
 
@@ -226,3 +227,49 @@ def test_barycentric_gradients_match_finite_differences():
     numeric = (loss(pos_h + step * direction) - loss(pos_h - step * direction)) / (2 * step)
     analytic = float(np.sum(grad * direction))
     assert abs(numeric - analytic) <= 2e-2 * abs(analytic) + 1e-2
+
+
+def test_covered_pixels_list_the_image_fragments_and_scatter_back():
+    verts, faces = _head_mesh(24)
+    camera = _camera(48)
+    attributes = jnp.asarray(np.random.default_rng(2).normal(size=(verts.shape[0], 3)), jnp.float32)
+    cotangent = jnp.asarray(np.random.default_rng(3).normal(size=(48, 48, 3)), jnp.float32)
+
+    def shaded(verts, listed):
+        pos_h, depth = camera.project(verts)
+        image = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True)
+        if not listed:
+            return interpolate(attributes, image, faces), image
+        count = int(image.mask.sum())
+        pixels, fragments = covered_pixels(image, pos_h, depth, faces, count + 7)
+        return scatter_pixels(interpolate(attributes, fragments, faces), pixels, (48, 48)), (
+            pixels,
+            fragments,
+            image,
+        )
+
+    (expected, image) = shaded(verts, False)
+    (values, (pixels, fragments, _)) = shaded(verts, True)
+    covered = np.flatnonzero(np.asarray(image.mask).reshape(-1))
+    assert 0.2 * 48 * 48 < covered.size
+    # Row-major, every covered pixel once, then 7 unused slots past the image.
+    np.testing.assert_array_equal(np.asarray(pixels), np.r_[covered, [48 * 48] * 7])
+    ids = np.asarray(fragments.triangle_id)
+    np.testing.assert_array_equal(
+        ids[: covered.size], np.asarray(image.triangle_id).reshape(-1)[covered]
+    )
+    assert (ids[covered.size :] == -1).all() and not bool(fragments.overflow)
+    np.testing.assert_allclose(
+        np.asarray(fragments.barycentrics)[: covered.size],
+        np.asarray(image.barycentrics).reshape(-1, 3)[covered],
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(np.asarray(values), np.asarray(expected), atol=1e-6)
+    # The same gradient to the vertices through the list as through the image.
+    gradient = jax.grad(lambda v: jnp.sum(shaded(v, True)[0] * cotangent))(verts)
+    reference = jax.grad(lambda v: jnp.sum(shaded(v, False)[0] * cotangent))(verts)
+    np.testing.assert_allclose(np.asarray(gradient), np.asarray(reference), atol=1e-4)
+    # Too small a budget is reported.
+    pos_h, depth = camera.project(verts)
+    _, short = covered_pixels(image, pos_h, depth, faces, covered.size - 1)
+    assert bool(short.overflow)
