@@ -11,7 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from renderer.geometry import planes, safe_normalize
+from renderer.geometry import safe_normalize
 
 # Changes OpenGL camera axes (y up, looking down -z) into OpenCV ones (y down, looking down +z).
 _GL_TO_CV = jnp.diag(jnp.array([1.0, -1.0, -1.0, 1.0]))
@@ -50,13 +50,7 @@ class _Camera(eqx.Module):
 
     def to_camera(self, points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
         """Return world points in the camera's OpenCV frame."""
-        # Written out on planes: XLA on CPU runs a (N, 3) x (3, 3) matmul as a library call
-        # several times slower than fused multiply-adds, in both passes.
-        transform = self.world_to_camera
-        x, y, z = planes(points)
-        rows = [transform[i, 0] * x + transform[i, 1] * y + transform[i, 2] * z + transform[i, 3]
-                for i in range(3)]  # fmt: skip
-        return jnp.stack(rows, axis=-1)
+        return points @ self.world_to_camera[:3, :3].T + self.world_to_camera[None, :3, 3]
 
 
 class PinholeCamera(_Camera):

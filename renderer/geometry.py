@@ -31,9 +31,7 @@ def planes(v: Float[Array, "... C"]) -> list[Float[Array, ...]]:
     ``(..., 1) * (..., 3)`` broadcast into a reduction over the size-3 axis that it does not
     fuse, which made shading's gradient ~5x slower than the same arithmetic on planes.
     """
-    # One split rather than C slices: the reverse pass of a split is one concatenation,
-    # where C slices' is C image-sized pads and their sum (~4 ms of a 224² frame's gradient).
-    return [c[..., 0] for c in jax.lax.split(v, (1,) * v.shape[-1], axis=v.ndim - 1)]
+    return [v[..., c] for c in range(v.shape[-1])]
 
 
 def normalize_planes(v: list[Array], eps: float = 1e-12) -> list[Array]:

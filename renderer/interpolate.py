@@ -15,13 +15,15 @@ def interpolate(
     attributes: Float[Array, "V C"],
     fragments: Fragments,
     faces: Int[Array, "F 3"],
-) -> Float[Array, "H W C"]:
+) -> Float[Array, "*pixels C"]:
     """Return per-pixel attributes interpolated with the fragments' barycentrics.
 
     Args:
         attributes: ``(V, C)`` per-vertex values (or per UV-vertex, with ``faces`` the UV
             faces: seam-split UVs use their own face array indexed like the mesh faces).
-        fragments: from :func:`renderer.rasterize.rasterize`.
+        fragments: from :func:`renderer.rasterize.rasterize` (an ``(H, W)`` image; the
+            result is ``(H, W, C)``) or :func:`renderer.rasterize.covered_pixels` (a list
+            of ``M`` pixels; the result is ``(M, C)``).
         faces: ``(F, 3)`` indices into ``attributes``, one row per rasterized triangle.
 
     Empty pixels get zeros. Differentiable in ``attributes`` and the barycentrics.
