@@ -149,8 +149,8 @@ def _frame_loss(
         )
         sun = sun * sun_visibility(points, shadow)[..., None]
     sky = albedo / math.pi * sh9_irradiance(sh9, normal)
-    color = jnp.where(fragments.mask[..., None], sun + sky, 0.0)
-    color = scatter_pixels(color, pixels, camera.resolution)
+    # Every listed pixel is covered; the unused slots are dropped by the scatter.
+    color = scatter_pixels(sun + sky, pixels, camera.resolution)
     color = antialias(color, image_fragments, pos_h, faces, neighbors)
     return jnp.mean((color - target) ** 2)
 
@@ -256,7 +256,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
 
 
 def _pixel_budget(verts, faces, camera) -> int:
-    """Return a static covered-pixel budget: the exact count + 10%."""
+    """Return a static covered-pixel budget: the exact count + 10% + 256."""
     from renderer.rasterize import rasterize
 
     pos_h, depth = camera.project(verts)

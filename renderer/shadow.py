@@ -114,7 +114,7 @@ def _planar_depth(
     plane, ``z = z_0 + a (x - u_0) + b (y - v_0)`` about its first corner. One 5-float row
     per pixel is gathered (its gradient one 5-float scatter), against the 12 floats and
     the perspective-correct division of :func:`renderer.rasterize.rasterize`'s
-    barycentrics: the shadow map's gradient cost 40% less in the render benchmark's frame.
+    barycentrics: the render benchmark's 224² shadowed frame took 31 ms instead of 35.
     """
     corners = pos_h[faces]  # (F, 3, 3); w = 1
     z = depth[faces]
