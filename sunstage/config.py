@@ -206,6 +206,9 @@ class PhotometricConfig:
     settled_rtol: float = 0.02
     sun_steps: int = 2
     sun_levels: int = 2
+    # On the levels where the sun is free, alternations go on past `alternations` while the
+    # sun's step is over sun_tolerance_deg, up to this many in all (<= alternations: never).
+    sun_max_alternations: int = 12
     sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
     exposure: bool = True  # a gain per frame
     # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
@@ -274,6 +277,8 @@ class PhotometricConfig:
             raise ConfigError("photometric.shininess_grid must list positive exponents")
         if self.shadow_resolution < 32 or self.shadow_sharpness <= 0:
             raise ConfigError("photometric.shadow_resolution >= 32, shadow_sharpness > 0")
+        if self.sun_max_alternations < 0:
+            raise ConfigError("photometric.sun_max_alternations must be >= 0")
         if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
         if self.sky_ridge < 0:

@@ -1014,7 +1014,12 @@ def photometric_fit(
             robust = _robust_weights(pred - level_samples.color, level_weight, scale)
         previous_cost = math.inf
         converged = False
-        for _ in range(config.alternations):
+        sun_free = level < config.sun_levels and config.sun_steps > 0
+        # Where the sun is free, a level runs past `alternations` while the sun still moves
+        # (sun_max_alternations): each step about halves when it converges slowly, and four
+        # rounds left one nominal stability capture's sun 2.8 deg off, still moving 0.6 deg.
+        rounds = max(config.alternations, config.sun_max_alternations if sun_free else 0)
+        for round_index in range(rounds):
             # A step that turns anything non-finite is undone (the state before it is kept),
             # and the level ends there; two in a row end the fit with an error.
             kept = (reflectance, lighting, exposure, observed, normal, visibility, robust,
@@ -1039,7 +1044,7 @@ def photometric_fit(
                 normal = shading_normals(samples, d)
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
             sun_before = lighting.sun_direction
-            for _ in range(config.sun_steps if level < config.sun_levels else 0):
+            for _ in range(config.sun_steps if sun_free else 0):
                 lighting, reflectance, damping = timed(
                     "sun_steps", _damped_sun_step, level_samples, cut(normal), reflectance,
                     lighting, cut(visibility), exposure, robust, damping, solve,
@@ -1067,13 +1072,12 @@ def photometric_fit(
                 iteration += 1
                 break
             robust = _robust_weights(pred - level_samples.color, level_weight, scale)
+            sun_step = float(angle_deg(sun_before, lighting.sun_direction))
             history.append({"stage": "alternation", "level": level_size, "iteration": iteration,
                             "samples_per_frame": count, "cost": cost,
                             "seconds": time.perf_counter() - start,
                             "sun_direction": np.asarray(lighting.sun_direction).tolist(),
-                            "sun_free": level < config.sun_levels and config.sun_steps > 0,
-                            "sun_step_deg": round(float(angle_deg(sun_before,
-                                                                  lighting.sun_direction)), 4),
+                            "sun_free": sun_free, "sun_step_deg": round(sun_step, 4),
                             })  # fmt: skip
             report(f"alternations at {level_size}² texels", iteration + 1, cost)
             iteration += 1
@@ -1081,6 +1085,9 @@ def photometric_fit(
                 converged = True
                 break
             previous_cost = cost
+            sun_settled = not sun_free or sun_step <= config.sun_tolerance_deg
+            if round_index + 1 >= config.alternations and sun_settled:
+                break
         if saver:
             saver.save({
                 "search_costs": search_costs, "level": level, "iteration": iteration,
