@@ -94,6 +94,14 @@ class PinholeCamera(_Camera):
         """Return unit vectors from world ``points`` toward the camera centre."""
         return safe_normalize(self.center.reshape((1,) * (points.ndim - 1) + (3,)) - points)
 
+    def resized(self, width: int, height: int) -> PinholeCamera:
+        """Return the same view as a ``width x height`` image: the intrinsics scale with the
+        image, so pixel ``(u, v)`` here is ``(u * width / W, v * height / H)`` there (the
+        image's edges stay its edges; pixel centres are at half-integers in both)."""
+        sx, sy = width / self.width, height / self.height
+        return PinholeCamera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy,
+                             self.world_to_camera, int(width), int(height))  # fmt: skip
+
 
 def pinhole_from_c2w_gl(
     camera_to_world_gl: Float[Array, "4 4"],

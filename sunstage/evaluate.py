@@ -39,6 +39,10 @@ from sunstage.errors import SunstageError
 METRICS = "metrics.json"
 SHEET = "contact_sheet.png"
 _SHEET_FRAMES = 12
+# Shading points per pixel side. The capture's pixels integrate their area; point samples
+# alias the skin's fine displacement and highlights: a synthetic capture's true scene
+# (128², nominal stability seed 3) scores 25.4 dB relit with 1, 26.8 with 2, 27.0 with 3.
+SUPERSAMPLE = 2
 
 
 def _aligned(render: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -91,12 +95,14 @@ def _lighting_group(test) -> str:
 
 def evaluate(
     fit_dir: str | Path, capture_dir: str | Path, out: str | Path | None = None, *,
-    env_lights: int = 64, progress=None,
+    env_lights: int = 64, supersample: int = SUPERSAMPLE, progress=None,
 ) -> dict:  # fmt: skip
     """Score the fit in ``fit_dir`` on ``capture_dir``'s test frames; write ``out/metrics.json``
     and ``out/contact_sheet.png`` (default ``out``: ``FIT/evaluation``); return the metrics.
 
-    ``progress(done, total)`` is called after each test frame.
+    ``progress(done, total)`` is called after each test frame. Each pixel is shaded at
+    ``supersample x supersample`` points and averaged, as a camera's pixel integrates its
+    area (:class:`sunstage.render_fit.FitRenderer`).
     """
     from sunstage.capture import load_capture
     from sunstage.io import write_json
@@ -114,7 +120,8 @@ def evaluate(
             f"{capture_dir} has no test frames (sunstage.test_frames in transforms.json) to "
             "evaluate on; hold some frames out, or use `sunstage synth`, which writes them"
         )
-    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions)
+    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions,
+                           supersample=supersample)  # fmt: skip
     frames_by_index = {frame.index: frame for frame in capture.frames}
     per_frame, tiles, labels = [], [], []
     for done, test in enumerate(tests, 1):
@@ -160,7 +167,7 @@ def evaluate(
         "groups": {g: _summary([f for f in per_frame if f["group"] == g])
                    for g in ("olat", "sun", "hdri", "view")
                    if any(f["group"] == g for f in per_frame)},
-        "env_lights": env_lights,
+        "env_lights": env_lights, "supersample": supersample,
     }  # fmt: skip
     metrics["train"] = _train_scores(scene, frames_by_index, renderer)
     astronomical = _astronomical_sun(scene, capture)

@@ -437,18 +437,7 @@ def resized(camera, width: int | None):
     """Return ``camera`` with its image scaled to ``width`` pixels (aspect kept)."""
     if width is None or width == camera.width:
         return camera
-    from renderer.camera import PinholeCamera
-
-    s = width / camera.width
-    return PinholeCamera(
-        fx=camera.fx * s,
-        fy=camera.fy * s,
-        cx=camera.cx * s,
-        cy=camera.cy * s,
-        world_to_camera=camera.world_to_camera,
-        width=int(width),
-        height=max(1, round(camera.height * s)),
-    )
+    return camera.resized(int(width), max(1, round(camera.height * width / camera.width)))
 
 
 def orbit_cameras(camera, center, count: int, degrees: float = 360.0) -> list:

@@ -252,8 +252,12 @@ class FitRenderer:
         regions: tuple[str, ...],
         *,
         shadow_resolution: int | None = None,
+        supersample: int = 1,
     ):
         from sunstage.scene_io import region_maps
+
+        if int(supersample) < 1:
+            raise ValueError(f"supersample must be a positive integer, got {supersample}")
 
         albedo = np.asarray(reflectance.albedo, np.float32)
         specular, shininess = region_maps(
@@ -276,6 +280,11 @@ class FitRenderer:
             specular_model=reflectance.specular_model,
         )
         self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
+        # Pixels are shaded at supersample x supersample points and box-filtered: a
+        # photograph's pixel integrates its area, and one point per pixel aliases fine
+        # displacement and specular detail (a synthetic capture's own true scene scored
+        # 25.4 dB point-sampled and 26.8 dB at 2 x 2 against its Mitsuba images, 128²).
+        self.supersample = int(supersample)
         self._budget = 0
         self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution
         self._measured_lights: set[tuple[int, int]] = set()  # (resolution, light count)
@@ -337,9 +346,32 @@ class FitRenderer:
                 raise RuntimeError("rasterizer tile budget overflow after re-measuring")
         return out
 
+    def _shaded(self, camera):
+        """Return the camera whose pixels are shaded: ``camera`` at ``supersample`` times
+        its resolution."""
+        factor = self.supersample
+        return camera if factor == 1 else camera.resized(camera.width * factor,
+                                                         camera.height * factor)  # fmt: skip
+
+    def _filtered(self, image: np.ndarray, row_axis: int = 0) -> np.ndarray:
+        """Return a supersampled image at the output resolution: the mean of each
+        ``supersample x supersample`` block of pixels (axes ``row_axis`` and the next)."""
+        factor = self.supersample
+        if factor == 1:
+            return image
+        from skimage.measure import block_reduce
+
+        block = [1] * image.ndim
+        block[row_axis] = block[row_axis + 1] = factor
+        return block_reduce(image, tuple(block), np.mean).astype(image.dtype)
+
     def render(self, camera, verts, directions, rgb, sky_sh, *, shadow_resolution=None):
         """Return ``(image (H, W, 3), alpha (H, W))`` under lights ``(L, 3)`` (world
         directions toward them, RGB irradiance) and an SH9 sky ``(9, 3)``, all NumPy."""
+        # The shadow map is sized for the output view: finer maps would sharpen the
+        # fitted shadow comparison, not antialias it.
+        resolution = shadow_resolution or self.shadow_resolution_for(camera)
+        camera = self._shaded(camera)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         rgb = np.asarray(rgb, np.float32).reshape(-1, 3)
         # Pad the lights to a multiple of LIGHT_BLOCK and render only the real ones: every
@@ -357,9 +389,9 @@ class FitRenderer:
             jnp.asarray(sky_sh, jnp.float32),
             jnp.asarray(count, jnp.int32),
             lights=jnp.asarray(directions, jnp.float32),
-            resolution=shadow_resolution or self.shadow_resolution_for(camera),
+            resolution=resolution,
         )
-        return np.asarray(result.image), np.asarray(result.alpha)
+        return self._filtered(np.asarray(result.image)), self._filtered(np.asarray(result.alpha))
 
     def olat(self, camera, verts, directions, *, chunk: int = OLAT_CHUNK):
         """Yield ``(start, images (C, H, W, 3))`` for chunks of the lights ``(L, 3)``, each
@@ -367,6 +399,7 @@ class FitRenderer:
         verts = jnp.asarray(verts, jnp.float32)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         resolution = self.shadow_resolution_for(camera)
+        camera = self._shaded(camera)
         self._budgets(camera, verts, jnp.asarray(directions), resolution)  # all the lights
         self._measured_lights.add((resolution, chunk))
         for start in range(0, directions.shape[0], chunk):
@@ -377,7 +410,7 @@ class FitRenderer:
             images, _ = self._call(
                 _OLAT, camera, verts, padded, lights=padded, resolution=resolution
             )
-            yield start, np.asarray(images[:count])
+            yield start, self._filtered(np.asarray(images[:count]), row_axis=1)
 
     def normals(self, camera, verts) -> np.ndarray:
         """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""

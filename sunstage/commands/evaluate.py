@@ -22,6 +22,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--env-lights", type=int, default=64,
         help="shadowed lights an environment map becomes (its brightest cells; default 64)",
     )  # fmt: skip
+    parser.add_argument(
+        "--supersample", type=int, default=None,
+        help="shading points per pixel side, averaged: a photograph's pixel integrates its "
+        "area (default 2)",
+    )  # fmt: skip
     parser.set_defaults(func=run)
 
 
@@ -30,16 +35,20 @@ def run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from sunstage.errors import SunstageError
-    from sunstage.evaluate import METRICS, evaluate
+    from sunstage.evaluate import METRICS, SUPERSAMPLE, evaluate
 
     if args.env_lights < 1:
         raise SunstageError("--env-lights must be at least 1")
+    supersample = SUPERSAMPLE if args.supersample is None else args.supersample
+    if supersample < 1:
+        raise SunstageError("--supersample must be at least 1")
     console = Console(stderr=True)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=True) as bar:
         task = bar.add_task("rendering test frames", total=None)
         metrics = evaluate(
             args.fit, args.capture, args.out, env_lights=args.env_lights,
+            supersample=supersample,
             progress=lambda done, total: bar.update(task, completed=done, total=total),
         )  # fmt: skip
     for kind in ("relight", "view"):

@@ -9,6 +9,8 @@ import numpy as np
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sunstage.commands.relight import add_supersample_argument
+
     parser = subparsers.add_parser(
         "olat",
         help="render an OLAT set (one image per light direction) from a fit",
@@ -33,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--envmap", type=Path, help="also relight with this map from the set")
     parser.add_argument("--rotate", type=float, default=0.0, help="turn the map (degrees)")
+    add_supersample_argument(parser)
     parser.set_defaults(func=run)
 
 
@@ -55,7 +58,11 @@ def run(args: argparse.Namespace) -> int:
     row = scene.frame(args.frame) if args.frame is not None else 0
     camera = lightstage.resized(scene.cameras[row], args.size)
     renderer = FitRenderer(
-        scene.model, scene.reflectance, scene.regions, shadow_resolution=args.shadow_resolution
+        scene.model,
+        scene.reflectance,
+        scene.regions,
+        shadow_resolution=args.shadow_resolution,
+        supersample=args.supersample,
     )
     out = Path(args.out)
     env = None

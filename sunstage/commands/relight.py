@@ -129,6 +129,16 @@ def add_view_arguments(parser) -> None:
         default=256,
         help="shadow map side for each --envmap light (default 256)",
     )
+    add_supersample_argument(parser)
+
+
+def add_supersample_argument(parser) -> None:
+    """``--supersample``: shading points per pixel side (:class:`FitRenderer`)."""
+    parser.add_argument(
+        "--supersample", type=int, default=2,
+        help="shading points per pixel side, averaged, against aliased skin detail and "
+        "outlines (default 2; 1 is fastest)",
+    )  # fmt: skip
 
 
 def check_view_arguments(args) -> None:
@@ -138,6 +148,8 @@ def check_view_arguments(args) -> None:
     resolution = getattr(args, "shadow_resolution", None)
     if resolution is not None and not 16 <= resolution <= 8192:
         raise SunstageError("--shadow-resolution must be between 16 and 8192")
+    if not 1 <= getattr(args, "supersample", 1) <= 8:
+        raise SunstageError("--supersample must be between 1 and 8")
 
 
 def shading_options(args) -> dict:
@@ -184,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     row = scene.frame(args.frame) if args.frame is not None else 0
     camera = lightstage.resized(scene.cameras[row], args.size)
     lights = lighting_from_args(scene, args, console)
-    renderer = renderer_for(scene)
+    renderer = renderer_for(scene, args)
     background = background_for(scene, args, camera, row, lights.get("env"))
     verts = scene.verts[row]
     exposure = float(scene.exposure[row])
@@ -228,10 +240,11 @@ def load_scene_for(args):
     return scene
 
 
-def renderer_for(scene):
+def renderer_for(scene, args):
     from sunstage.render_fit import FitRenderer
 
-    return FitRenderer(scene.model, scene.reflectance, scene.regions)
+    return FitRenderer(scene.model, scene.reflectance, scene.regions,
+                       supersample=args.supersample)  # fmt: skip
 
 
 def edited(scene, args):

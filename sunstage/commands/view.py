@@ -11,7 +11,7 @@ from sunstage.errors import SunstageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from sunstage.commands.relight import BACKGROUNDS
+    from sunstage.commands.relight import BACKGROUNDS, add_supersample_argument
 
     parser = subparsers.add_parser(
         "view",
@@ -63,6 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=256,
         help="shadow map side for each --envmap light (default 256)",
     )
+    add_supersample_argument(parser)
     parser.set_defaults(func=run)
 
 
@@ -105,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         sun = (np.asarray(scene.lighting.sun_direction), np.asarray(scene.lighting.sun_rgb))
         lights = lightstage.lighting(scene, sun=sun)
-    renderer = relight.renderer_for(scene)
+    renderer = relight.renderer_for(scene, args)
     pano = None
     if args.background == "panorama":
         pano, _ = lightstage.panorama(scene)

@@ -37,6 +37,18 @@ def test_look_at_centres_the_target_and_keeps_up():
     )
 
 
+def test_a_resized_camera_sees_the_same_view_at_its_own_resolution():
+    camera = pinhole_from_c2w_gl(jnp.eye(4), 100.0, 120.0, 30.0, 25.0, 64, 48)
+    points = jnp.array([[0.0, 0.0, -2.0], [0.13, -0.07, -1.0], [-0.2, 0.1, -1.5]])
+    uv = np.asarray(camera.pixels(points))
+    for width, height in ((128, 96), (192, 144), (32, 24)):
+        resized = camera.resized(width, height)
+        assert (resized.width, resized.height) == (width, height)
+        scale = np.array([width / 64, height / 48])
+        np.testing.assert_allclose(np.asarray(resized.pixels(points)), uv * scale, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(resized.center), np.asarray(camera.center))
+
+
 def test_light_camera_frames_the_sphere_with_positive_depth():
     light = jnp.array([0.3, 0.8, 0.52])
     light = light / jnp.linalg.norm(light)

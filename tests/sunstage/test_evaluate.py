@@ -25,9 +25,10 @@ def truth_fit(truth_fit_dir):
 
 def test_the_true_scene_scores_high_and_its_truth_errors_are_zero(truth_fit, tmp_path):
     capture, fit = truth_fit
-    metrics = evaluate(fit, capture, tmp_path / "eval", env_lights=16)
+    # One point per pixel: the capture was rendered so, by the same image model.
+    metrics = evaluate(fit, capture, tmp_path / "eval", env_lights=16, supersample=1)
     written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-    assert written["relight"] == metrics["relight"]
+    assert written["relight"] == metrics["relight"] and written["supersample"] == 1
     assert (tmp_path / "eval" / "contact_sheet.png").is_file()
     for kind, count in (("relight", 4), ("view", 2)):
         summary = metrics[kind]

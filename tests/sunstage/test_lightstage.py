@@ -37,7 +37,18 @@ def _smooth_sky(height=64):
 def test_truth_fit_re_renders_its_capture(fit_dir, tmp_path):
     """The fit directory holds the true scene: a re-render matches the training frame."""
     out = tmp_path / "own.exr"
-    assert main(["relight", str(fit_dir), "--out", str(out), "--background", "frame"]) == 0
+    # The capture was rendered with one point per pixel, by the same image model.
+    argv = [
+        "relight",
+        str(fit_dir),
+        "--out",
+        str(out),
+        "--background",
+        "frame",
+        "--supersample",
+        "1",
+    ]
+    assert main(argv) == 0
     frame = read_linear_rgb(fit_dir.parent / "capture" / "frames" / "0000.png")
     mask = cv2.imread(str(fit_dir.parent / "capture" / "masks" / "0000.png"), 0) == 255
     error = np.abs(np.clip(read_exr(out), 0, 1) - frame)[mask]  # frames are 8-bit, clipped
@@ -123,7 +134,8 @@ def test_olat_combination_equals_the_direct_environment_render(fit_dir, tmp_path
     combined = read_exr(out / "relit.exr")
 
     scene = lightstage.load_fit(fit_dir)
-    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=128)
+    renderer = FitRenderer(scene.model, scene.reflectance, scene.regions, shadow_resolution=128,
+                           supersample=2)  # the olat command's default  # fmt: skip
     dirs, rgb, remainder = env_light_split(jnp.asarray(sky), 512, (16, 32))
     assert float(jnp.abs(remainder).max()) == 0.0
     direct, alpha = renderer.render(scene.cameras[0], scene.verts[0], dirs, rgb, np.zeros((9, 3)))
@@ -363,3 +375,32 @@ def _video_frames(path) -> int:
         count += 1
     capture.release()
     return count
+
+
+def test_supersampling_averages_each_pixels_area(fit_dir):
+    """A supersampled pixel is the mean of a finer render's pixels over its area, and
+    closer than one point per pixel to the area mean of many points (a photograph's pixel
+    integrates its area)."""
+    from sunstage.render_fit import FitRenderer
+
+    scene = lightstage.load_fit(fit_dir)
+    camera, verts = scene.cameras[0], scene.verts[0]
+    light = scene.lighting
+
+    def render(supersample, view=camera):
+        renderer = FitRenderer(scene.model, scene.reflectance, scene.regions,
+                               supersample=supersample)  # fmt: skip
+        return renderer.render(view, verts, light.sun_direction, light.sun_rgb, light.sky_sh)
+
+    (point, _), (two, two_alpha), (area, area_alpha) = render(1), render(2), render(8)
+    assert two.shape == point.shape == (camera.height, camera.width, 3)
+    fine, fine_alpha = render(1, camera.resized(2 * camera.width, 2 * camera.height))
+    blocks = (camera.height, 2, camera.width, 2)
+    np.testing.assert_allclose(two, fine.reshape(*blocks, 3).mean(axis=(1, 3)), atol=1e-6)
+    np.testing.assert_allclose(two_alpha, fine_alpha.reshape(blocks).mean(axis=(1, 3)), atol=1e-6)
+    assert 0.0 < area_alpha.mean() and np.any((area_alpha > 0.05) & (area_alpha < 0.95))
+    error_point = np.abs(point - area).mean()
+    error_two = np.abs(two - area).mean()
+    assert error_two < 0.5 * error_point, (error_point, error_two)
+    with pytest.raises(ValueError, match="supersample"):
+        FitRenderer(scene.model, scene.reflectance, scene.regions, supersample=0)
