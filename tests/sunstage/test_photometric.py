@@ -75,8 +75,10 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     inputs, _ = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
     reference = photometric.photometric_fit(inputs, faces, config)
-    # The coarse level fits the first 256 samples of each frame, the finest all 1024.
-    assert [h["samples_per_frame"] for h in reference.history] == [256, 1024]
+    # The coarse level fits the first 256 samples of each frame (while the sun still moves,
+    # over more than its one alternation: sun_max_alternations), the finest all 1024.
+    counts = [h["samples_per_frame"] for h in reference.history]
+    assert counts[-1] == 1024 and set(counts[:-1]) == {256}, counts
 
     class Stop(Exception):
         pass
