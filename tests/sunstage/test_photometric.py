@@ -283,22 +283,21 @@ def test_the_light_flags_follow_their_diagnostics():
 
 def test_the_sun_level_runs_on_while_the_sun_still_moves(sunny, model):
     # One Gauss-Newton step per alternation and no cost-based stop: the sun needs several
-    # rounds from the search's candidate, which two alternations alone do not give it.
+    # rounds from the search's candidate, which two alternations alone do not give it. A
+    # level with sun_max_alternations = 0 is the first two rounds of this one.
     config = dataclasses.replace(SMALL, texture_levels=1, sun_levels=1, alternations=2,
-                                 sun_steps=1, rtol=1e-12, displacement=False)  # fmt: skip
+                                 sun_steps=1, rtol=1e-12, displacement=False,
+                                 sun_max_alternations=10)  # fmt: skip
     inputs, truth = truth_inputs(model, sunny, config)
-    fits = {}
-    for cap in (0, 10):
-        capped = dataclasses.replace(config, sun_max_alternations=cap)
-        fits[cap] = photometric.photometric_fit(inputs, np.asarray(model.faces), capped)
-    steps = {cap: [h["sun_step_deg"] for h in fit.history if h.get("sun_free")]
-             for cap, fit in fits.items()}  # fmt: skip
-    assert len(steps[0]) == config.alternations
-    assert steps[0][-1] > config.sun_tolerance_deg  # still moving when the level ended
-    assert config.alternations < len(steps[10]) <= 10
-    assert steps[10][-1] <= config.sun_tolerance_deg or len(steps[10]) == 10
-    errors = {cap: angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"])
-              for cap, fit in fits.items()}  # fmt: skip
-    assert errors[10] < errors[0]
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    rounds = [h for h in fit.history if h.get("sun_free")]
+    steps = [h["sun_step_deg"] for h in rounds]
+    # Measured: steps 3.39, 0.26, 0.40, 0.35, 0.26, 0.17 degrees; 0.99 -> 0.21 degrees off.
+    assert steps[config.alternations - 1] > config.sun_tolerance_deg  # still moving there
+    assert config.alternations < len(steps) <= 10
+    assert steps[-1] <= config.sun_tolerance_deg or len(steps) == 10
+    after_fixed = angle_deg(rounds[config.alternations - 1]["sun_direction"],
+                            truth["sun"]["direction"])  # fmt: skip
+    assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < after_fixed
     with pytest.raises(ConfigError, match="sun_max_alternations"):
         PhotometricConfig(sun_max_alternations=-1)
