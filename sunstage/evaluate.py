@@ -39,10 +39,6 @@ from sunstage.errors import SunstageError
 METRICS = "metrics.json"
 SHEET = "contact_sheet.png"
 _SHEET_FRAMES = 12
-# Shading points per pixel side. The capture's pixels integrate their area; point samples
-# alias the skin's fine displacement and highlights: a synthetic capture's true scene
-# (128², nominal stability seed 3) scores 25.4 dB relit with 1, 26.8 with 2, 27.0 with 3.
-SUPERSAMPLE = 2
 
 
 def _aligned(render: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -95,20 +91,21 @@ def _lighting_group(test) -> str:
 
 def evaluate(
     fit_dir: str | Path, capture_dir: str | Path, out: str | Path | None = None, *,
-    env_lights: int = 64, supersample: int = SUPERSAMPLE, progress=None,
+    env_lights: int = 64, supersample: int | None = None, progress=None,
 ) -> dict:  # fmt: skip
     """Score the fit in ``fit_dir`` on ``capture_dir``'s test frames; write ``out/metrics.json``
     and ``out/contact_sheet.png`` (default ``out``: ``FIT/evaluation``); return the metrics.
 
     ``progress(done, total)`` is called after each test frame. Each pixel is shaded at
     ``supersample x supersample`` points and averaged, as a camera's pixel integrates its
-    area (:class:`sunstage.render_fit.FitRenderer`).
+    area (None: :data:`sunstage.render_fit.SUPERSAMPLE`).
     """
     from sunstage.capture import load_capture
     from sunstage.io import write_json
     from sunstage.lightstage import lighting, load_fit, read_env, render_lighting
-    from sunstage.render_fit import FitRenderer
+    from sunstage.render_fit import SUPERSAMPLE, FitRenderer
 
+    supersample = SUPERSAMPLE if supersample is None else supersample
     start = time.perf_counter()
     fit_dir, capture_dir = Path(fit_dir), Path(capture_dir)
     out = fit_dir / "evaluation" if out is None else Path(out)

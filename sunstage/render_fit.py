@@ -34,6 +34,12 @@ SHADOW_SHARPNESS = 10000.0
 SHADOW_BIAS = 0.01
 # Lights shaded per call of the OLAT renderer: bounds memory at (chunk, H, W, 3).
 OLAT_CHUNK = 8
+# Shading points per pixel side that the rendering commands and `sunstage evaluate` use. A
+# camera's pixel integrates its area; one point per pixel aliases the skin's fine
+# displacement, its highlights and the outline: a synthetic capture's true scene (128²,
+# nominal stability seed 3) relit 25.4 dB against its Mitsuba images with 1, 26.8 with 2
+# and 27.0 with 3.
+SUPERSAMPLE = 2
 # Lights per compiled render: ``FitRenderer.render`` pads to a multiple of it.
 LIGHT_BLOCK = 64
 # Directions over the whole sphere at which a renderer first measures its shadow maps' tile
@@ -280,10 +286,8 @@ class FitRenderer:
             specular_model=reflectance.specular_model,
         )
         self.shadow_resolution = int(shadow_resolution) if shadow_resolution else None
-        # Pixels are shaded at supersample x supersample points and box-filtered: a
-        # photograph's pixel integrates its area, and one point per pixel aliases fine
-        # displacement and specular detail (a synthetic capture's own true scene scored
-        # 25.4 dB point-sampled and 26.8 dB at 2 x 2 against its Mitsuba images, 128²).
+        # Pixels are shaded at supersample x supersample points and box-filtered (why:
+        # SUPERSAMPLE).
         self.supersample = int(supersample)
         self._budget = 0
         self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution

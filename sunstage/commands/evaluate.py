@@ -7,6 +7,8 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sunstage.commands.relight import add_supersample_argument
+
     parser = subparsers.add_parser(
         "evaluate",
         help="score a fit on a capture's test frames (PSNR, SSIM; errors against ground truth)",
@@ -22,11 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--env-lights", type=int, default=64,
         help="shadowed lights an environment map becomes (its brightest cells; default 64)",
     )  # fmt: skip
-    parser.add_argument(
-        "--supersample", type=int, default=None,
-        help="shading points per pixel side, averaged: a photograph's pixel integrates its "
-        "area (default 2)",
-    )  # fmt: skip
+    add_supersample_argument(parser)
     parser.set_defaults(func=run)
 
 
@@ -34,14 +32,13 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
+    from sunstage.commands.relight import supersample_of
     from sunstage.errors import SunstageError
-    from sunstage.evaluate import METRICS, SUPERSAMPLE, evaluate
+    from sunstage.evaluate import METRICS, evaluate
 
     if args.env_lights < 1:
         raise SunstageError("--env-lights must be at least 1")
-    supersample = SUPERSAMPLE if args.supersample is None else args.supersample
-    if supersample < 1:
-        raise SunstageError("--supersample must be at least 1")
+    supersample = supersample_of(args)
     console = Console(stderr=True)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=True) as bar:

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from sunstage.render_fit import FitRenderer
 
     console = Console(stderr=True)
-    from sunstage.commands.relight import check_view_arguments
+    from sunstage.commands.relight import check_view_arguments, supersample_of
 
     check_view_arguments(args)
     directions = lightstage.light_directions(args.directions)
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         scene.reflectance,
         scene.regions,
         shadow_resolution=args.shadow_resolution,
-        supersample=args.supersample,
+        supersample=supersample_of(args),
     )
     out = Path(args.out)
     env = None

@@ -133,12 +133,22 @@ def add_view_arguments(parser) -> None:
 
 
 def add_supersample_argument(parser) -> None:
-    """``--supersample``: shading points per pixel side (:class:`FitRenderer`)."""
+    """``--supersample``: shading points per pixel side (read with :func:`supersample_of`)."""
     parser.add_argument(
-        "--supersample", type=int, default=2,
+        "--supersample", type=int,
         help="shading points per pixel side, averaged, against aliased skin detail and "
         "outlines (default 2; 1 is fastest)",
     )  # fmt: skip
+
+
+def supersample_of(args) -> int:
+    """Return ``--supersample``, or the rendering default (``render_fit.SUPERSAMPLE``)."""
+    from sunstage.render_fit import SUPERSAMPLE
+
+    value = SUPERSAMPLE if args.supersample is None else args.supersample
+    if not 1 <= value <= 8:
+        raise SunstageError("--supersample must be between 1 and 8")
+    return value
 
 
 def check_view_arguments(args) -> None:
@@ -148,8 +158,8 @@ def check_view_arguments(args) -> None:
     resolution = getattr(args, "shadow_resolution", None)
     if resolution is not None and not 16 <= resolution <= 8192:
         raise SunstageError("--shadow-resolution must be between 16 and 8192")
-    if not 1 <= getattr(args, "supersample", 1) <= 8:
-        raise SunstageError("--supersample must be between 1 and 8")
+    if getattr(args, "supersample", None) is not None:
+        supersample_of(args)
 
 
 def shading_options(args) -> dict:
@@ -244,7 +254,7 @@ def renderer_for(scene, args):
     from sunstage.render_fit import FitRenderer
 
     return FitRenderer(scene.model, scene.reflectance, scene.regions,
-                       supersample=args.supersample)  # fmt: skip
+                       supersample=supersample_of(args))  # fmt: skip
 
 
 def edited(scene, args):

@@ -366,6 +366,11 @@ def test_bad_requests_are_clear_errors(fit_dir, tmp_path, capsys):
         == 2
     )
     assert "--lat and --lon" in capsys.readouterr().err
+    for command in (["relight", str(fit_dir), "--out", str(tmp_path / "x.png")],
+                    ["olat", str(fit_dir), "--out", str(tmp_path)],
+                    ["evaluate", str(fit_dir), str(fit_dir.parent / "capture")]):  # fmt: skip
+        assert main([*command, "--supersample", "0"]) == 2
+        assert "--supersample must be between 1 and 8" in capsys.readouterr().err
 
 
 def _video_frames(path) -> int:
