@@ -770,10 +770,11 @@ def _free_vectors(mask: CoarseParams, params: CoarseParams):
 
 def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
               scale_centre, masks: MaskObservations | None = None,
-              max_steps: int | None = None, on_step=None):  # fmt: skip
+              max_steps: int | None = None, on_step=None, patience: int = 0):  # fmt: skip
     """Return ``(params, converged, steps, cost)`` from Schur-complement Levenberg-Marquardt.
 
-    ``scale_centre`` is the log scale the inter-ocular prior is centred on."""
+    ``scale_centre`` is the log scale the inter-ocular prior is centred on. With
+    ``patience``, ``patience`` rejected steps in a row end the solve as converged."""
     frames = _flat_frames(params.frames)
     face = _flat_shared(params.face, params.camera)
     frame_free, face_free = _free_vectors(mask, params)
@@ -814,7 +815,7 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
     cost, blocks = evaluate(frames, face)
     damping = 1e-3
     converged = False
-    steps = 0
+    steps = rejected = 0
     while steps < max_steps:
         steps += 1
         trial_frames, trial_face = _damped_step(
@@ -836,9 +837,12 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
             break
         if not accepted:
             damping *= 4.0
-            if damping > 1e8:
+            rejected += 1
+            if damping > 1e8 or rejected == patience:
                 converged = True  # no step lowers the cost: a (local) minimum
                 break
+        else:
+            rejected = 0
     return _unflat_params(frames, face), converged, steps, cost
 
 
@@ -985,6 +989,7 @@ def coarse_fit(
         params, done, more, cost = _joint_lm(
             params, mask, model, observations, pass_config, scale_centre, masks=silhouettes,
             max_steps=None if resolution is None else config.mask_steps, on_step=on_step,
+            patience=0 if resolution is None else config.mask_patience,
         )  # fmt: skip
         steps += more
         if resolution is None:

@@ -108,6 +108,11 @@ class CoarseConfig:
     # An outline's gradient only reaches about a pixel, so coarse levels move it further.
     mask_levels: int = 1
     mask_steps: int = 8
+    # A silhouette pass also ends after this many rejected steps in a row (0: never): the
+    # outline's cost moves by whole pixels, so near its minimum even a heavily damped step
+    # flips some and no step lowers it. The standard capture's pass at 112 px had 11 steps
+    # accepted, then 12 rejected in a row.
+    mask_patience: int = 3
     # POOR_GEOMETRY (a flag in fit.json) where the fit's median skin IoU against the masks
     # is under this. On the stability sweep's 128² captures every fit under 0.97 failed
     # (three: 3 px landmark noise twice, one nominal subject) and every other was at 0.978
@@ -127,8 +132,10 @@ class CoarseConfig:
             raise ConfigError(
                 "coarse.mask_weight must be >= 0, mask_resolution >= 16, mask_max_pixels >= 64"
             )
-        if self.mask_steps < 0 or self.mask_levels < 1:
-            raise ConfigError("coarse.mask_steps must be >= 0 and mask_levels >= 1")
+        if self.mask_steps < 0 or self.mask_levels < 1 or self.mask_patience < 0:
+            raise ConfigError(
+                "coarse.mask_steps and mask_patience must be >= 0 and mask_levels >= 1"
+            )
         if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0 or self.focal_prior_sigma <= 0:
             raise ConfigError(
                 "coarse.inter_ocular_m, scale_prior_sigma and focal_prior_sigma must be positive"
@@ -209,6 +216,11 @@ class PhotometricConfig:
     # On the levels where the sun is free, alternations go on past `alternations` while the
     # sun's step is over sun_tolerance_deg, up to this many in all (<= alternations: never).
     sun_max_alternations: int = 12
+    # On the finest level, with displacement, alternations go on past `alternations` while
+    # the last relative cost change is over settled_rtol (the displacement is still
+    # lowering the cost), up to this many in all (<= alternations: never). Each extra round
+    # takes displacement_steps / alternations more Adam steps.
+    settle_max_alternations: int = 8
     sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
     exposure: bool = True  # a gain per frame
     # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
@@ -277,8 +289,10 @@ class PhotometricConfig:
             raise ConfigError("photometric.shininess_grid must list positive exponents")
         if self.shadow_resolution < 32 or self.shadow_sharpness <= 0:
             raise ConfigError("photometric.shadow_resolution >= 32, shadow_sharpness > 0")
-        if self.sun_max_alternations < 0:
-            raise ConfigError("photometric.sun_max_alternations must be >= 0")
+        if self.sun_max_alternations < 0 or self.settle_max_alternations < 0:
+            raise ConfigError(
+                "photometric.sun_max_alternations and settle_max_alternations must be >= 0"
+            )
         if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
         if self.sky_ridge < 0:

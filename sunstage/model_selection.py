@@ -65,7 +65,7 @@ def _reduced(inputs, config: PhotometricConfig):
     reduced = dataclasses.replace(
         config, select=(), solver="alternating", texture_size=config.select_texture_size,
         texture_levels=1, alternations=config.select_alternations, sun_levels=1, sun_steps=1,
-        sun_max_alternations=0,  # every candidate gets the same alternations
+        sun_max_alternations=0, settle_max_alternations=0,  # the same rounds for every candidate
         sun_candidates=min(config.sun_candidates, 96),
         search_samples_per_frame=min(config.search_samples_per_frame, 64),
         displacement_steps=min(config.displacement_steps, 30),

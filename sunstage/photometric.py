@@ -1019,6 +1019,12 @@ def photometric_fit(
         # (sun_max_alternations): each step about halves when it converges slowly, and four
         # rounds left one nominal stability capture's sun 2.8 deg off, still moving 0.6 deg.
         rounds = max(config.alternations, config.sun_max_alternations if sun_free else 0)
+        # The finest level with displacement runs on while the cost still falls by more than
+        # settled_rtol per round (settle_max_alternations): four rounds left two of four
+        # nominal stability captures' displacement lowering the cost 2-2.5% a round.
+        settles = finest and use_displacement
+        if settles:
+            rounds = max(rounds, config.settle_max_alternations)
         for round_index in range(rounds):
             # A step that turns anything non-finite is undone (the state before it is kept),
             # and the level ends there; two in a row end the fit with an error.
@@ -1084,9 +1090,12 @@ def photometric_fit(
             if abs(previous_cost - cost) <= config.rtol * abs(cost):
                 converged = True
                 break
+            cost_settled = not settles or abs(previous_cost - cost) <= config.settled_rtol * abs(
+                cost
+            )
             previous_cost = cost
             sun_settled = not sun_free or sun_step <= config.sun_tolerance_deg
-            if round_index + 1 >= config.alternations and sun_settled:
+            if round_index + 1 >= config.alternations and sun_settled and cost_settled:
                 break
         if saver:
             saver.save({

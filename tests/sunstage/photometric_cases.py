@@ -24,6 +24,7 @@ SMALL = PhotometricConfig(
     sun_steps=2,
     sun_levels=2,
     displacement_steps=12,
+    settle_max_alternations=0,  # the finest level's extra rounds have a test of their own
     shadow_resolution=256,
     holdout_every=0,
 )

@@ -165,6 +165,41 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
     assert np.nanmax(np.asarray(with_masks.landmark_rmse_px)) < 3.0
 
 
+def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
+    """The outline's cost moves by whole pixels: near its minimum no step descends, and
+    ``mask_patience`` rejections in a row end the pass where a fixed count went on."""
+    rng = np.random.default_rng(4)
+    truth, cameras = _rig(model, 6, rng)
+    identity = jnp.asarray(np.clip(rng.normal(0, 1.2, model.n_identity), -2.5, 2.5), jnp.float32)
+    truth = CoarseParams(FaceParams(identity, jnp.asarray(0.0)), truth.frames)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 1.0, (6, 68, 2)), jnp.float32
+    )
+    observations = LandmarkObservations(landmarks, jnp.ones(6, bool), cameras, jnp.arange(6))
+    masks = _render_masks(model, truth, cameras)
+
+    def fit(patience):
+        accepted = []
+
+        def progress(name, step, cost):
+            if name.startswith("silhouette"):
+                accepted.append((step, cost))
+
+        config = CoarseConfig(mask_steps=30, mask_patience=patience)
+        return coarse_fit(model, observations, config, masks=masks, progress=progress), accepted
+
+    patient, patient_steps = fit(2)
+    fixed, fixed_steps = fit(0)
+    assert patient.result == "successful" and patient.steps < fixed.steps
+    # The same solve up to where the patient one stopped, which the fixed one spent rejecting.
+    assert fixed_steps[: len(patient_steps)] == patient_steps
+    last = patient_steps[-1][0]
+    assert all(step > last + 2 for step, _ in fixed_steps[len(patient_steps) :])
+    assert patient.cost <= 1.01 * fixed.cost
+    with pytest.raises(ConfigError, match="mask_patience"):
+        CoarseConfig(mask_patience=-1)
+
+
 def test_intrinsics_that_cannot_explain_a_frame_are_named(model):
     rng = np.random.default_rng(6)
     truth, cameras = _rig(model, 6, rng)

@@ -1,6 +1,7 @@
 """Photometric fit: recovery on its own image model, flags, determinism, resuming, outputs."""
 
 import dataclasses
+import itertools
 import json
 import os
 import subprocess
@@ -301,3 +302,23 @@ def test_the_sun_level_runs_on_while_the_sun_still_moves(sunny, model):
     assert angle_deg(fit.lighting.sun_direction, truth["sun"]["direction"]) < after_fixed
     with pytest.raises(ConfigError, match="sun_max_alternations"):
         PhotometricConfig(sun_max_alternations=-1)
+
+
+def test_the_finest_level_runs_on_while_the_displacement_still_lowers_the_cost(sunny, model):
+    # One level, no free sun and no rtol stop: what ends the level after `alternations` is
+    # the cost still falling by more than settled_rtol. A level with
+    # settle_max_alternations = 0 is the first two rounds of this one.
+    config = dataclasses.replace(SMALL, texture_levels=1, sun_levels=0, alternations=2,
+                                 rtol=1e-12, settled_rtol=1e-3, displacement_steps=24,
+                                 settle_max_alternations=8)  # fmt: skip
+    inputs, _ = truth_inputs(model, sunny, config)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    costs = [h["cost"] for h in fit.history if h["stage"] == "alternation"]
+    changes = [abs(a - b) / abs(b) for a, b in itertools.pairwise(costs)]
+    assert changes[config.alternations - 2] > config.settled_rtol  # still falling there
+    assert config.alternations < len(costs) <= 8
+    assert changes[-1] <= config.settled_rtol or len(costs) == 8
+    assert costs[-1] < costs[config.alternations - 1]
+    assert fit.diagnostics["converged"] == (changes[-1] <= config.settled_rtol)
+    with pytest.raises(ConfigError, match="settle_max_alternations"):
+        PhotometricConfig(settle_max_alternations=-1)
