@@ -142,9 +142,8 @@ def _render_masks(model, params, cameras):
     ]
 
 
-def test_silhouette_term_fixes_what_landmarks_leave_open(model):
-    """A face outside the mean shape: landmarks alone leave the outline off; with the masks
-    the fitted skin matches them (IoU) and the outline's gradient moved the shape."""
+def _off_mean_face(model):
+    """Six frames of a face outside the mean shape: noisy landmarks and exact masks."""
     rng = np.random.default_rng(4)
     truth, cameras = _rig(model, 6, rng)
     identity = jnp.asarray(np.clip(rng.normal(0, 1.2, model.n_identity), -2.5, 2.5), jnp.float32)
@@ -153,7 +152,13 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
         rng.normal(0, 1.0, (6, 68, 2)), jnp.float32
     )
     observations = LandmarkObservations(landmarks, jnp.ones(6, bool), cameras, jnp.arange(6))
-    masks = _render_masks(model, truth, cameras)
+    return observations, _render_masks(model, truth, cameras)
+
+
+def test_silhouette_term_fixes_what_landmarks_leave_open(model):
+    """A face outside the mean shape: landmarks alone leave the outline off; with the masks
+    the fitted skin matches them (IoU) and the outline's gradient moved the shape."""
+    observations, masks = _off_mean_face(model)
     masks[3] = None  # a frame without a mask takes part through its landmarks only
     without = coarse_fit(model, observations, CoarseConfig(mask_weight=0.0), masks=masks)
     config = CoarseConfig(mask_levels=3, mask_steps=6)
@@ -168,15 +173,7 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
 def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
     """The outline's cost moves by whole pixels: near its minimum no step descends, and
     ``mask_patience`` rejections in a row end the pass where a fixed count went on."""
-    rng = np.random.default_rng(4)
-    truth, cameras = _rig(model, 6, rng)
-    identity = jnp.asarray(np.clip(rng.normal(0, 1.2, model.n_identity), -2.5, 2.5), jnp.float32)
-    truth = CoarseParams(FaceParams(identity, jnp.asarray(0.0)), truth.frames)
-    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
-        rng.normal(0, 1.0, (6, 68, 2)), jnp.float32
-    )
-    observations = LandmarkObservations(landmarks, jnp.ones(6, bool), cameras, jnp.arange(6))
-    masks = _render_masks(model, truth, cameras)
+    observations, masks = _off_mean_face(model)
 
     def fit(patience):
         accepted = []
