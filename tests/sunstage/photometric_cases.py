@@ -31,13 +31,15 @@ SMALL = PhotometricConfig(
 
 
 @contextlib.contextmanager
-def compilations(caplog):
+def compilations(caplog, clear: bool = True):
     """Count the block's compilations by jitted function name: ``compiled["_epoch"]``.
 
-    The caches are cleared first, so that every compilation the block needs is one (a
+    The caches are cleared first (unless ``clear`` is false: then what an earlier block
+    compiled is reused), so that every compilation the block needs is one (a
     persistent-cache hit is still logged as compiling)."""
     compiled = collections.Counter()
-    jax.clear_caches()
+    if clear:
+        jax.clear_caches()
     with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
         start = len(caplog.records)
         yield compiled

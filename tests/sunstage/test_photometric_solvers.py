@@ -150,16 +150,19 @@ def test_traced_options_fit_as_the_static_ones_and_share_compilations(sunny, mod
     steps = ("_linear_blocks", "_direction_step", "_project", "_search_costs",
              "_displacement_steps", "_cost_and_prediction", "_prediction")  # fmt: skip
 
-    def traced_fits(*chosen):
-        with compilations(caplog) as compiled:
-            fits = [photometric.photometric_fit(inputs, faces, dataclasses.replace(config, **o),
-                                                scores_only=True, traced_options=True)
-                    for o in chosen]  # fmt: skip
-        return fits, {name: compiled[name] for name in steps}
+    def traced_fit(option, clear):
+        with compilations(caplog, clear=clear) as compiled:
+            fit = photometric.photometric_fit(inputs, faces, dataclasses.replace(config, **option),
+                                              scores_only=True, traced_options=True)  # fmt: skip
+        return fit, {name: compiled[name] for name in steps}
 
-    _, alone = traced_fits(options[0])
-    traced, together = traced_fits(*options)
-    assert together == alone and alone["_linear_blocks"] == config.texture_levels
+    # The second candidate, after the first, compiles none of the steps: the first's serve.
+    first, first_compiled = traced_fit(options[0], clear=True)
+    second, second_compiled = traced_fit(options[1], clear=False)
+    assert first_compiled["_linear_blocks"] == config.texture_levels
+    assert all(first_compiled[name] > 0 for name in steps)
+    assert all(count == 0 for count in second_compiled.values())
+    traced = [first, second]
     for option, fit in zip(options, traced, strict=True):
         static = photometric.photometric_fit(inputs, faces, dataclasses.replace(config, **option),
                                              scores_only=True)  # fmt: skip
