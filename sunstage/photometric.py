@@ -1087,14 +1087,13 @@ def photometric_fit(
                             })  # fmt: skip
             report(f"alternations at {level_size}² texels", iteration + 1, cost)
             iteration += 1
-            if abs(previous_cost - cost) <= config.rtol * abs(cost):
+            change = abs(previous_cost - cost) / max(abs(cost), 1e-30)  # inf in round one
+            if change <= config.rtol:
                 converged = True
                 break
-            cost_settled = not settles or abs(previous_cost - cost) <= config.settled_rtol * abs(
-                cost
-            )
             previous_cost = cost
             sun_settled = not sun_free or sun_step <= config.sun_tolerance_deg
+            cost_settled = not settles or change <= config.settled_rtol
             if round_index + 1 >= config.alternations and sun_settled and cost_settled:
                 break
         if saver:
