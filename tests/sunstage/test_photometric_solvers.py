@@ -10,6 +10,15 @@ from sunstage import photometric
 from sunstage.metrics import angle_deg
 from tests.sunstage.photometric_cases import SMALL, compilations, truth_inputs
 
+# The shapes every fit in this module shares but the paper schedule's. The Beckmann fit and
+# the non-finite-step fit are the traced-options test's two candidates compiled in, so that
+# test's own static fits read theirs from the suite's compilation cache.
+BASE = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
+                           search_samples_per_frame=64, alternations=2, sun_steps=1,
+                           displacement_steps=4)  # fmt: skip
+BECKMANN = dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=False)
+BLINN_PHONG = dict(specular_model="blinn_phong", sun_colour=True, specular="region", exposure=True)
+
 
 def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
     sunny, model, tmp_path, caplog
@@ -66,12 +75,7 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
     from sunstage.scene_io import load_scene, save_scene
     from sunstage.truth_fit import write_truth_fit
 
-    # The shapes of the non-finite-step test's fit (same module), so that the two share the
-    # compilations the lobe does not change.
-    config = dataclasses.replace(SMALL, specular_model="beckmann", texture_levels=1,
-                                 samples_per_frame=512, texture_size=32, sun_candidates=48,
-                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
-                                 displacement_steps=0)  # fmt: skip
+    config = dataclasses.replace(BASE, **BECKMANN)
     inputs, _ = truth_inputs(model, sunny, config)
     fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
     assert fit.reflectance.specular_model == "beckmann"
@@ -101,9 +105,7 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
 
 
 def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch, caplog):
-    config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
-                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
-                                 displacement_steps=4)  # fmt: skip
+    config = dataclasses.replace(BASE, **BLINN_PHONG)  # a rollback ends a level: two levels
     inputs, _ = truth_inputs(model, sunny, config)
     real = photometric._linear_blocks
     calls = {"n": 0}
@@ -138,15 +140,10 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
 def test_traced_options_fit_as_the_static_ones_and_share_compilations(sunny, model, caplog):
     """Model selection's candidates go in with their options traced: each candidate must
     fit as the same options compiled in would, and a second candidate compile nothing."""
-    config = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
-                                 search_samples_per_frame=64, alternations=2, sun_steps=1,
-                                 displacement_steps=4)  # fmt: skip
+    config = BASE
     inputs, _ = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
-    options = [
-        dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=True),
-        dict(specular_model="blinn_phong", sun_colour=True, specular="region", exposure=False),
-    ]
+    options = [BECKMANN, BLINN_PHONG]  # every option differs between the two
     steps = ("_linear_blocks", "_direction_step", "_project", "_search_costs",
              "_displacement_steps", "_cost_and_prediction", "_prediction")  # fmt: skip
 
