@@ -18,10 +18,7 @@ jax.config.update("jax_enable_x64", False)
 
 # Compilation is most of the suite's time, and many modules compile the same programs
 # (the same fit steps and renders at the same small shapes): a persistent cache turns a
-# module's repeat compilation into a file read. Every program goes in, the one-operation
-# ones too: each module compiles hundreds of them again after the caches are cleared below
-# (test_evaluate, test_lightstage and test_contact_sheet in one run: 157 -> 148 s, with
-# 928 entries instead of 38 at a 0.3 s threshold). A cache entry is found by the program's
+# module's repeat compilation into a file read. A cache entry is found by the program's
 # text, so a hit returns exactly what compiling would. The process that starts the run
 # (xdist's controller, or the only process) makes the directory; the workers inherit the
 # variable and share it. It is set by configuration, not by JAX's own variable, so that
@@ -34,7 +31,7 @@ if _OWNS_CACHE:
     os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="sunstage-tests-jax-cache-")
 if os.environ[_CACHE_VARIABLE] != "off":
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
     jax.config.update("jax_compilation_cache_max_size", 8 << 30)
 # Nor does the command line's own cache (sunstage.xla_flags) serve the fits the tests run
 # in subprocesses: they compile as on a fresh machine and leave nothing in the home folder.
