@@ -65,26 +65,35 @@ def sample_texture(
     y0 = jnp.floor(y)
     fx = x - x0
     fy = y - y0
-    # Each texel's 2x2 block (itself, right, below, below-right) as one row of a table on
-    # the texture padded by one texel (edge copies for "clamp", wrapped for "repeat"): one
-    # row gather per lookup, whose gradient is one row scatter-add, instead of four.
-    padded = jnp.pad(texture, ((1, 1), (1, 1), (0, 0)), mode="edge" if wrap == "clamp" else "wrap")
-    blocks = jnp.concatenate(
-        [padded[:-1, :-1], padded[:-1, 1:], padded[1:, :-1], padded[1:, 1:]], axis=-1
-    ).reshape(-1, 4 * channels)
-    # Padded coordinates: texel i sits at i + 1; clamping to [0, size] keeps the block
-    # inside the padded texture and reproduces edge clamping exactly.
+    # The 2x2 block's texel indices, wrapped or clamped tap by tap, gathered as one
+    # (..., 4) index array from the flat texture: one gather, whose gradient is one
+    # scatter-add into a buffer the texture's size. A table of every texel's block built
+    # from a padded texture (one row per lookup) cost a 4-channel copy of the whole
+    # texture each call and its transpose in the gradient: the render benchmark's 224²
+    # shadowed frame (an albedo texture and a shadow map) took 39 ms that way, 37 ms this.
+    # Brought into range as floats first: a far-off coordinate cast to int32 overflows.
     if wrap == "repeat":
-        col = jnp.mod(x0.astype(jnp.int32), width) + 1
-        row = jnp.mod(y0.astype(jnp.int32), height) + 1
+        col = jnp.mod(x0, width).astype(jnp.int32)
+        row = jnp.mod(y0, height).astype(jnp.int32)
+        cols = jnp.mod(jnp.stack([col, col + 1], axis=-1), width)
+        rows = jnp.mod(jnp.stack([row, row + 1], axis=-1), height)
     else:
-        col = jnp.clip(x0, -1, width - 1).astype(jnp.int32) + 1
-        row = jnp.clip(y0, -1, height - 1).astype(jnp.int32) + 1
-    block = blocks[row * (width + 1) + col]  # (..., 4 C)
+        col = jnp.clip(x0, -1, width - 1).astype(jnp.int32)
+        row = jnp.clip(y0, -1, height - 1).astype(jnp.int32)
+        cols = jnp.clip(jnp.stack([col, col + 1], axis=-1), 0, width - 1)
+        rows = jnp.clip(jnp.stack([row, row + 1], axis=-1), 0, height - 1)
+    index = jnp.stack(
+        [
+            rows[..., 0] * width + cols[..., 0],
+            rows[..., 0] * width + cols[..., 1],
+            rows[..., 1] * width + cols[..., 0],
+            rows[..., 1] * width + cols[..., 1],
+        ],
+        axis=-1,
+    )
+    taps = texture.reshape(-1, channels)[index]  # (..., 4, C)
     weights = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
-    values = [
-        sum(weights[k] * block[..., k * channels + c] for k in range(4)) for c in range(channels)
-    ]
+    values = [sum(weights[k] * taps[..., k, c] for k in range(4)) for c in range(channels)]
     return jnp.stack(values, axis=-1)
 
 

@@ -97,6 +97,14 @@ def test_sample_texture_matches_reference(wrap):
     )
 
 
+def test_far_off_lookups_clamp_to_the_edge_texels():
+    # Far beyond int32's range: indices are brought into range before the cast.
+    texture = np.arange(12, dtype=np.float32).reshape(3, 4, 1)
+    uv = jnp.array([[1e12, 0.5], [-1e12, 0.5], [0.5 / 4, 1e12], [0.5 / 4, -1e12]])
+    got = np.asarray(sample_texture(jnp.asarray(texture), uv))[:, 0]
+    np.testing.assert_allclose(got, [texture[1, 3, 0], texture[1, 0, 0], 0.0, 8.0])
+
+
 def test_texture_gradients_match_finite_differences():
     rng = np.random.default_rng(2)
     texture = jnp.asarray(rng.uniform(size=(6, 6, 2)), jnp.float32)
