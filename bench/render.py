@@ -5,8 +5,10 @@ culled, a static tile budget) -> the covered pixels as a list (``covered_pixels`
 budget: the empty ones are more than half the frame) -> interpolate normals, positions and
 UVs -> albedo texture lookup -> Blinn-Phong sun (x soft shadow from a 256² ``shadow_map`` in
 the shadow variant) + SH9 sky -> back into the image (``scatter_pixels``) -> ``antialias``
--> L2 loss against a target image. The backward pass is the
-gradient with respect to the vertices, the sun direction and the 256² albedo texture.
+(a static budget of the pixels it may blend) -> L2 loss against a target image. The
+backward pass is the gradient with respect to the vertices, the sun direction and the 256²
+albedo texture. ``python -m bench.run`` runs it as the command line runs a fit, with malloc
+asking for huge pages (:mod:`sunstage.xla_flags`).
 
 Meshes are head-sized (16 x 22 x 20 cm ellipsoids with a face bulge, UV spheres of ~9k and
 ~35k triangles) seen from 0.45 m with ``fx = 1.7 W``, so the head fills ~70% of the frame.
@@ -104,6 +106,7 @@ def _frame_loss(
     *,
     budget,
     pixel_budget,
+    outline_budget,
     shadow_budget,
 ):
     """Return the L2 loss of one rendered frame against ``target`` (see the module docstring)."""
@@ -151,7 +154,7 @@ def _frame_loss(
     sky = albedo / math.pi * sh9_irradiance(sh9, normal)
     # Every listed pixel is covered; the unused slots are dropped by the scatter.
     color = scatter_pixels(sun + sky, pixels, camera.resolution)
-    color = antialias(color, image_fragments, pos_h, faces, neighbors)
+    color = antialias(color, image_fragments, pos_h, faces, neighbors, max_pixels=outline_budget)
     return jnp.mean((color - target) ** 2)
 
 
@@ -198,9 +201,11 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     pos_h, _ = camera.project(verts)
     light = light_camera(sun_dir / jnp.linalg.norm(sun_dir), jnp.asarray(center), radius, 256)
     light_pos_h, _ = light.project(verts)
+    neighbors = jnp.asarray(triangle_neighbors(faces_np))
     budgets = {
         "budget": _budget(pos_h, faces_np, camera.resolution),
         "pixel_budget": _pixel_budget(verts, faces, camera),
+        "outline_budget": _outline_budget(verts, faces, neighbors, camera),
         "shadow_budget": _budget(light_pos_h, faces_np, light.resolution),
     }
     args = (
@@ -209,7 +214,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
         texture,
         faces,
         uvs,
-        jnp.asarray(triangle_neighbors(faces_np)),
+        neighbors,
         camera,
         jnp.asarray(SUN_RGB, jnp.float32),
         jnp.asarray(0.1, jnp.float32),
@@ -226,6 +231,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
             _frame_loss,
             budget=budgets["budget"],
             pixel_budget=budgets["pixel_budget"],
+            outline_budget=budgets["outline_budget"],
             shadow_budget=shadow_budget,
         )
         if variant == "forward":
@@ -245,11 +251,13 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
                 "compile_s": round(compile_s, 2),
                 "tile_budget": budgets["budget"],
                 "pixel_budget": budgets["pixel_budget"],
+                "outline_budget": budgets["outline_budget"],
                 "shadow_tile_budget": shadow_budget,
             }
         )
-    # Both budgets must hold, or the timings are of an image with holes.
-    overflow = _overflow(verts, faces, camera, light, budgets)
+    # The tile and pixel budgets must hold, or the timings are of an image with holes
+    # (the outline budget falls back to the slower dense blend instead: checked as well).
+    overflow = _overflow(verts, faces, neighbors, camera, light, budgets)
     for entry in results:
         entry["overflow"] = overflow
     return results
@@ -264,8 +272,20 @@ def _pixel_budget(verts, faces, camera) -> int:
     return int(1.1 * covered) + 256
 
 
-def _overflow(verts, faces, camera, light, budgets) -> bool:
+def _outline_budget(verts, faces, neighbors, camera) -> int:
+    """Return a static budget of pixels ``antialias`` may blend: the exact count + 10% + 256."""
+    from renderer.antialias import blend_candidate_count
+    from renderer.rasterize import rasterize
+
+    pos_h, depth = camera.project(verts)
+    fragments = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True)
+    count = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
+    return int(1.1 * count) + 256
+
+
+def _overflow(verts, faces, neighbors, camera, light, budgets) -> bool:
     """Return whether any budget overflowed for this scene (none may)."""
+    from renderer.antialias import blend_candidate_count
     from renderer.rasterize import covered_pixels, rasterize
 
     pos_h, depth = camera.project(verts)
@@ -282,7 +302,8 @@ def _overflow(verts, faces, camera, light, budgets) -> bool:
         cull_backfaces=True,
         max_tiles=budgets["shadow_budget"],
     )
-    return bool(listed.overflow) or bool(shadow.overflow)
+    outline = int(blend_candidate_count(main, pos_h, faces, neighbors))
+    return bool(listed.overflow) or bool(shadow.overflow) or outline > budgets["outline_budget"]
 
 
 def _mitsuba(mesh_name, resolution, spp, repeats) -> dict:

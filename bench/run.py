@@ -74,4 +74,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from sunstage.xla_flags import restart_with_malloc_tunables
+
+    restart_with_malloc_tunables()  # timed as the command line runs (see sunstage.xla_flags)
     sys.exit(main())

@@ -105,6 +105,21 @@ def antialias_dense(
     return out
 
 
+def blend_candidate_count(
+    fragments: Fragments,
+    pos_h: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    neighbors: Int[Array, "F 3"],
+) -> Int[Array, ""]:
+    """Return how many pixels :func:`antialias` lists for these fragments: its
+    ``max_pixels`` must be at least this for the listed-pixel path to run (pass it, plus a
+    margin, as a static budget under ``jax.jit``, as with
+    :func:`renderer.rasterize.tile_count`)."""
+    faces = jnp.asarray(faces, jnp.int32)
+    neighbors = jnp.asarray(neighbors, jnp.int32)
+    return jnp.sum(_blend_candidates(fragments.triangle_id, pos_h, faces, neighbors))
+
+
 def _blend_candidates(tri_id, pos_h, faces, neighbors):
     """Return ``(H, W)``: the pixels :func:`antialias` may change (a superset, no gradient).
 

@@ -7,7 +7,11 @@ import importlib
 import sys
 
 from sunstage.errors import SunstageError
-from sunstage.xla_flags import prefer_fast_compilation, use_compilation_cache
+from sunstage.xla_flags import (
+    prefer_fast_compilation,
+    restart_with_malloc_tunables,
+    use_compilation_cache,
+)
 
 # Each module in sunstage.commands defines ``register(subparsers)``, which adds its
 # subcommand and sets ``func`` (taking the parsed namespace, returning an exit code); a
@@ -32,7 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return the process exit code."""
+    """Run the command line; return the process exit code.
+
+    ``argv`` None means the process's own arguments: the process is the command, and it
+    first restarts itself with malloc's huge-page tunable (:mod:`sunstage.xla_flags`).
+    """
+    if argv is None:
+        restart_with_malloc_tunables()
     prefer_fast_compilation()  # before anything starts JAX's backend
     args = build_parser().parse_args(argv)
     if args.compilation_cache:

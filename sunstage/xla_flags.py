@@ -22,6 +22,20 @@ nothing in the process has run a JAX computation yet.
 Compilation is also what a second fit on the same machine would repeat: the same steps at
 the same shapes. The command line therefore keeps compiled programs in a persistent cache
 (:func:`use_compilation_cache`), so that only a machine's first fit pays for them.
+
+Memory is the third: XLA:CPU allocates each run of a compiled program's temporaries as
+one block (150 MB for the render benchmark's 512² frame) and frees it at the end, and
+glibc's malloc gives such memory back to the kernel: a block over its mmap threshold (at
+most 32 MB) is unmapped, and a smaller one is trimmed off the heap once the threshold it
+adapts has been passed. So every run faults its temporaries in again, 4 KB at a time.
+Measured here on that frame: 22,000-26,000 page faults and 54-62 ms of system time per
+126 ms call. :data:`MALLOC_TUNABLES` ask glibc to back the large blocks with 2 MB
+transparent huge pages (``hugetlb``) and to keep freed heap memory for the next run (a
+fixed mmap threshold, a trim threshold and a top pad). Render benchmark, 224² / 512²
+forward+backward+shadow, runs one after the other: 31.1 / 131.0 ms with none, 25.4 / 79.5
+with ``hugetlb`` alone, 21.7 / 73.1 with all four. glibc reads its tunables only when a
+process starts, so the command line restarts itself once with them set
+(:func:`restart_with_malloc_tunables`).
 """
 
 from __future__ import annotations
@@ -29,6 +43,8 @@ from __future__ import annotations
 import functools
 import mmap
 import os
+import platform
+import sys
 from pathlib import Path
 
 CACHE_VARIABLE = "SUNSTAGE_COMPILE_CACHE"
@@ -39,6 +55,16 @@ CACHE_MIN_COMPILE_SECONDS = 0.2
 # Beyond this size the least recently used entries go (the demo writes about 10 MB).
 CACHE_MAX_BYTES = 2 << 30
 FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters"
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+MALLOC_TUNABLES = (
+    HUGE_PAGES_TUNABLE,
+    "glibc.malloc.mmap_threshold=33554432",  # glibc's largest: blocks up to 32 MB on the heap
+    "glibc.malloc.trim_threshold=536870912",  # keep up to 512 MB of freed heap
+    "glibc.malloc.top_pad=67108864",  # grow the heap 64 MB at a time
+)
+# Set in the restarted process, so that it never restarts again.
+RESTARTED_VARIABLE = "SUNSTAGE_RESTARTED_WITH_TUNABLES"
+TRANSPARENT_HUGE_PAGES = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
 @functools.cache  # a miss reads all of jaxlib (0.2 s); the command line asks per command
@@ -115,3 +141,63 @@ def use_compilation_cache() -> Path | None:
     # A size limit also turns on the cache's file locks: two fits may share the folder.
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return folder
+
+
+def malloc_tunable_environment(
+    environ: dict[str, str],
+    *,
+    libc: tuple[str, str] | None = None,
+    huge_page_mode: str | None = None,
+) -> dict[str, str] | None:
+    """Return the environment to restart with under :data:`MALLOC_TUNABLES` (after the
+    user's other tunables), or None when a restart would change nothing.
+
+    None when: the process is a restart already; ``GLIBC_TUNABLES`` already tunes
+    ``glibc.malloc`` (the user's choice wins); or the C library is not glibc 2.35 or later
+    (the first with ``hugetlb``). ``hugetlb`` is left out unless the kernel's transparent
+    huge pages are in ``madvise`` mode (``always`` gives them without asking, ``never`` not
+    at all). ``libc`` and ``huge_page_mode`` default to this machine's
+    (``platform.libc_ver()`` and the kernel's setting).
+    """
+    if environ.get(RESTARTED_VARIABLE):
+        return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc." in tunables:
+        return None
+    name, version = libc if libc is not None else platform.libc_ver()
+    try:
+        major, minor = (int(part) for part in version.split(".")[:2])
+    except ValueError:
+        return None
+    if name != "glibc" or (major, minor) < (2, 35):
+        return None
+    if huge_page_mode is None:
+        try:
+            huge_page_mode = TRANSPARENT_HUGE_PAGES.read_text()
+        except OSError:
+            huge_page_mode = ""
+    chosen = [
+        tunable
+        for tunable in MALLOC_TUNABLES
+        if tunable != HUGE_PAGES_TUNABLE or "[madvise]" in huge_page_mode
+    ]
+    joined = ":".join([tunables, *chosen] if tunables else chosen)
+    return {**environ, "GLIBC_TUNABLES": joined, RESTARTED_VARIABLE: "1"}
+
+
+def restart_with_malloc_tunables() -> None:
+    """Replace this process with itself, same arguments, under :func:`malloc_tunable_environment`.
+
+    Call it first thing in a process's entry point: nothing done before it survives.
+    Returns (and the process goes on as it is) when a restart would change nothing or the
+    interpreter cannot be executed again.
+    """
+    environment = malloc_tunable_environment(dict(os.environ))
+    if environment is None or not sys.executable:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, sys.orig_argv, environment)
+    except OSError:
+        return

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from renderer.antialias import _blend_candidates, antialias, antialias_dense, antialias_pixels
+from renderer.antialias import (
+    antialias,
+    antialias_dense,
+    antialias_pixels,
+    blend_candidate_count,
+)
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.geometry import triangle_neighbors
 from renderer.rasterize import rasterize, tile_count
@@ -175,10 +180,11 @@ def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian()
     np.testing.assert_allclose(np.asarray(jvp_sparse), np.asarray(jvp_dense), atol=1e-5)
 
 
-@pytest.mark.parametrize("max_pixels", [None, 16])
+@pytest.mark.parametrize("max_pixels", [None, 16, "counted"])
 def test_antialias_blends_listed_candidates_like_the_dense_pass(max_pixels):
     """The default path lists the pixels that may blend; a budget too small for them (16
-    here) falls back to the dense pass. Both must equal it in values and gradients."""
+    here) falls back to the dense pass; ``blend_candidate_count`` is the smallest budget
+    that lists them all. Each must equal the dense pass in values and gradients."""
     shaded, base, faces, neighbors, rng = _occlusion_scene()
     weights = jnp.asarray(rng.normal(0, 1, (48, 48, 2)), jnp.float32)
 
@@ -186,15 +192,17 @@ def test_antialias_blends_listed_candidates_like_the_dense_pass(max_pixels):
         image, fragments, pos_h = shaded(v)
         return jnp.sum(weights * blend(image, fragments, pos_h, faces, neighbors))
 
-    listed = functools.partial(antialias, max_pixels=max_pixels)
     image, fragments, pos_h = shaded(base)
+    count = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
+    if max_pixels == "counted":
+        max_pixels = count
+    listed = functools.partial(antialias, max_pixels=max_pixels)
     out = jax.jit(listed)(image, fragments, pos_h, faces, neighbors)
     reference = antialias_dense(image, fragments, pos_h, faces, neighbors)
     # The sphere's outline lies over the square, so only its few true silhouette edges
     # blend; the candidates (pixels next to a silhouette triangle) are far more.
     assert int(jnp.sum(jnp.any(reference != image, axis=-1))) >= 5
-    candidates = _blend_candidates(fragments.triangle_id, pos_h, faces, neighbors)
-    assert int(jnp.sum(candidates)) > 16  # so the 16-pixel budget takes the dense fallback
+    assert count > 16  # so the 16-pixel budget takes the dense fallback
     np.testing.assert_allclose(np.asarray(out), np.asarray(reference), atol=1e-5)
     grad, grad_reference = (
         jax.jit(jax.grad(loss), static_argnums=1)(base, b) for b in (listed, antialias_dense)

@@ -117,3 +117,89 @@ def test_every_command_but_the_benchmarks_uses_the_compilation_cache():
     assert parser.parse_args(["evaluate", "fit", "capture"]).compilation_cache
     assert parser.parse_args(["fit", "capture", "--out", "out"]).compilation_cache
     assert not parser.parse_args(["bench", "--quick"]).compilation_cache  # times compiling
+
+
+GLIBC = ("glibc", "2.36")
+MADVISE = "always [madvise] never\n"
+
+
+def test_the_malloc_restart_adds_the_tunables_once_and_only_where_it_changes_something():
+    base = {"PATH": "/bin"}
+    restart = xla_flags.malloc_tunable_environment(base, libc=GLIBC, huge_page_mode=MADVISE)
+    assert restart["GLIBC_TUNABLES"].split(":") == list(xla_flags.MALLOC_TUNABLES)
+    assert xla_flags.HUGE_PAGES_TUNABLE in xla_flags.MALLOC_TUNABLES
+    assert restart["PATH"] == "/bin" and restart[xla_flags.RESTARTED_VARIABLE] == "1"
+    assert xla_flags.malloc_tunable_environment(restart, libc=GLIBC, huge_page_mode=MADVISE) is None
+    others = {**base, "GLIBC_TUNABLES": "glibc.rtld.optional_static_tls=512"}
+    joined = xla_flags.malloc_tunable_environment(others, libc=GLIBC, huge_page_mode=MADVISE)
+    assert joined["GLIBC_TUNABLES"].split(":") == [
+        "glibc.rtld.optional_static_tls=512",
+        *xla_flags.MALLOC_TUNABLES,
+    ]
+    for users in ("glibc.malloc.hugetlb=0", "glibc.malloc.arena_max=2"):
+        tuned = {**base, "GLIBC_TUNABLES": users}
+        assert (
+            xla_flags.malloc_tunable_environment(tuned, libc=GLIBC, huge_page_mode=MADVISE) is None
+        )
+    for libc in (("glibc", "2.34"), ("", ""), ("musl", "1.2")):
+        assert xla_flags.malloc_tunable_environment(base, libc=libc, huge_page_mode=MADVISE) is None
+    # Huge pages are asked for only where the kernel gives them on request.
+    for mode in ("[always] madvise never", "always madvise [never]", ""):
+        kept = xla_flags.malloc_tunable_environment(base, libc=GLIBC, huge_page_mode=mode)
+        expected = [t for t in xla_flags.MALLOC_TUNABLES if t != xla_flags.HUGE_PAGES_TUNABLE]
+        assert kept["GLIBC_TUNABLES"].split(":") == expected
+
+
+_HUGE_PAGES_IN_USE = """
+import os, re, sys
+from sunstage import xla_flags
+xla_flags.restart_with_malloc_tunables()
+import numpy as np
+block = np.ones(64 << 20, np.uint8)  # over malloc's mmap threshold: mapped for itself
+address = block.ctypes.data
+huge = 0
+for mapping in open("/proc/self/smaps").read().split("\\n"):
+    fields = re.match(r"([0-9a-f]+)-([0-9a-f]+) ", mapping)
+    if fields:
+        inside = int(fields[1], 16) <= address < int(fields[2], 16)
+    elif inside and mapping.startswith("AnonHugePages:"):
+        huge = int(mapping.split()[1])
+print(os.environ.get("GLIBC_TUNABLES"), huge, sys.argv[1:])
+"""
+
+
+@pytest.mark.skipif(
+    xla_flags.HUGE_PAGES_TUNABLE
+    not in (xla_flags.malloc_tunable_environment({}) or {}).get("GLIBC_TUNABLES", ""),
+    reason="glibc older than 2.35, or transparent huge pages not in madvise mode",
+)
+def test_a_restarted_process_keeps_its_arguments_and_gets_huge_pages():
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES",)}
+    env.pop(xla_flags.RESTARTED_VARIABLE, None)
+    done = subprocess.run([sys.executable, "-c", _HUGE_PAGES_IN_USE, "a", "b c"], env=env,
+                          check=True, capture_output=True, text=True)  # fmt: skip
+    tunables, huge_kb, argv = done.stdout.strip().split(" ", 2)
+    assert tunables.split(":") == list(xla_flags.MALLOC_TUNABLES)
+    assert argv == "['a', 'b c']"
+    assert int(huge_kb) >= 32 << 10  # most of the 64 MB block came in 2 MB pages
+
+
+def test_the_command_line_restarts_itself_under_the_tunables_when_it_is_the_process():
+    code = (
+        "import os, sys\n"
+        "print(os.environ.get('GLIBC_TUNABLES'), flush=True)\n"
+        "from sunstage.cli import main\n"
+        "sys.argv = ['sunstage', 'model', '--help']\n"
+        "main()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    env.pop(xla_flags.RESTARTED_VARIABLE, None)
+    expected = xla_flags.malloc_tunable_environment(env)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    if expected is None:  # nothing to gain on this machine: no restart
+        assert lines[0] == "None" and lines[1].startswith("usage: sunstage model")
+    else:  # printed once before the restart and once after, then the command ran
+        assert lines[:2] == ["None", expected["GLIBC_TUNABLES"]]
+        assert lines[2].startswith("usage: sunstage model")
