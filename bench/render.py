@@ -359,6 +359,8 @@ def _machine() -> dict:
         "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        # malloc's tunables change these timings (see sunstage.xla_flags)
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
     try:
         import mitsuba
