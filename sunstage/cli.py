@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the process exit code.
 
     ``argv`` None means the process's own arguments: the process is the command, and it
-    first restarts itself with malloc's huge-page tunable (:mod:`sunstage.xla_flags`).
+    first restarts itself under glibc malloc tunables (:mod:`sunstage.xla_flags`).
     """
     if argv is None:
         restart_with_malloc_tunables()

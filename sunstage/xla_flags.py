@@ -32,7 +32,7 @@ Measured here on that frame: 22,000-26,000 page faults and 54-62 ms of system ti
 126 ms call. :data:`MALLOC_TUNABLES` ask glibc to back the large blocks with 2 MB
 transparent huge pages (``hugetlb``) and to keep freed heap memory for the next run (a
 fixed mmap threshold, a trim threshold and a top pad). Render benchmark, 224² / 512²
-forward+backward+shadow, runs one after the other: 31.1 / 131.0 ms with none, 25.4 / 79.5
+forward+backward+shadow, runs one after the other: 40.0 / 115.9 ms with none, 25.4 / 79.5
 with ``hugetlb`` alone, 21.7 / 73.1 with all four. glibc reads its tunables only when a
 process starts, so the command line restarts itself once with them set
 (:func:`restart_with_malloc_tunables`).
