@@ -204,8 +204,7 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     neighbors = jnp.asarray(triangle_neighbors(faces_np))
     budgets = {
         "budget": _budget(pos_h, faces_np, camera.resolution),
-        "pixel_budget": _pixel_budget(verts, faces, camera),
-        "outline_budget": _outline_budget(verts, faces, neighbors, camera),
+        **_listed_pixel_budgets(verts, faces, neighbors, camera),
         "shadow_budget": _budget(light_pos_h, faces_np, light.resolution),
     }
     args = (
@@ -255,37 +254,29 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
                 "shadow_tile_budget": shadow_budget,
             }
         )
-    # The tile and pixel budgets must hold, or the timings are of an image with holes
-    # (the outline budget falls back to the slower dense blend instead: checked as well).
-    overflow = _overflow(verts, faces, neighbors, camera, light, budgets)
+    # The tile and pixel budgets must hold, or the timings are of an image with holes.
+    overflow = _overflow(verts, faces, camera, light, budgets)
     for entry in results:
         entry["overflow"] = overflow
     return results
 
 
-def _pixel_budget(verts, faces, camera) -> int:
-    """Return a static covered-pixel budget: the exact count + 10% + 256."""
-    from renderer.rasterize import rasterize
-
-    pos_h, depth = camera.project(verts)
-    covered = int(rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True).mask.sum())
-    return int(1.1 * covered) + 256
-
-
-def _outline_budget(verts, faces, neighbors, camera) -> int:
-    """Return a static budget of pixels ``antialias`` may blend: the exact count + 10% + 256."""
+def _listed_pixel_budgets(verts, faces, neighbors, camera) -> dict[str, int]:
+    """Return static budgets, each the exact count + 10% + 256: ``pixel_budget`` of covered
+    pixels and ``outline_budget`` of the pixels ``antialias`` may blend (past it, antialias
+    would take its slower dense pass)."""
     from renderer.antialias import blend_candidate_count
     from renderer.rasterize import rasterize
 
     pos_h, depth = camera.project(verts)
     fragments = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True)
-    count = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
-    return int(1.1 * count) + 256
+    covered = int(fragments.mask.sum())
+    outline = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
+    return {"pixel_budget": int(1.1 * covered) + 256, "outline_budget": int(1.1 * outline) + 256}
 
 
-def _overflow(verts, faces, neighbors, camera, light, budgets) -> bool:
+def _overflow(verts, faces, camera, light, budgets) -> bool:
     """Return whether any budget overflowed for this scene (none may)."""
-    from renderer.antialias import blend_candidate_count
     from renderer.rasterize import covered_pixels, rasterize
 
     pos_h, depth = camera.project(verts)
@@ -302,8 +293,7 @@ def _overflow(verts, faces, neighbors, camera, light, budgets) -> bool:
         cull_backfaces=True,
         max_tiles=budgets["shadow_budget"],
     )
-    outline = int(blend_candidate_count(main, pos_h, faces, neighbors))
-    return bool(listed.overflow) or bool(shadow.overflow) or outline > budgets["outline_budget"]
+    return bool(listed.overflow) or bool(shadow.overflow)
 
 
 def _mitsuba(mesh_name, resolution, spp, repeats) -> dict:

@@ -73,22 +73,14 @@ def sample_texture(
     # shadowed frame (an albedo texture and a shadow map) took 39 ms that way, 37 ms this.
     # Brought into range as floats first: a far-off coordinate cast to int32 overflows.
     if wrap == "repeat":
-        col = jnp.mod(x0, width).astype(jnp.int32)
-        row = jnp.mod(y0, height).astype(jnp.int32)
-        cols = jnp.mod(jnp.stack([col, col + 1], axis=-1), width)
-        rows = jnp.mod(jnp.stack([row, row + 1], axis=-1), height)
+        col0 = jnp.mod(x0, width).astype(jnp.int32)
+        row0 = jnp.mod(y0, height).astype(jnp.int32)
+        col1, row1 = (col0 + 1) % width, (row0 + 1) % height
     else:
-        col = jnp.clip(x0, -1, width - 1).astype(jnp.int32)
-        row = jnp.clip(y0, -1, height - 1).astype(jnp.int32)
-        cols = jnp.clip(jnp.stack([col, col + 1], axis=-1), 0, width - 1)
-        rows = jnp.clip(jnp.stack([row, row + 1], axis=-1), 0, height - 1)
+        col0, col1 = (jnp.clip(c, 0, width - 1).astype(jnp.int32) for c in (x0, x0 + 1))
+        row0, row1 = (jnp.clip(r, 0, height - 1).astype(jnp.int32) for r in (y0, y0 + 1))
     index = jnp.stack(
-        [
-            rows[..., 0] * width + cols[..., 0],
-            rows[..., 0] * width + cols[..., 1],
-            rows[..., 1] * width + cols[..., 0],
-            rows[..., 1] * width + cols[..., 1],
-        ],
+        [row0 * width + col0, row0 * width + col1, row1 * width + col0, row1 * width + col1],
         axis=-1,
     )
     taps = texture.reshape(-1, channels)[index]  # (..., 4, C)

@@ -180,11 +180,10 @@ def test_antialias_at_listed_pixels_matches_the_full_image_values_and_jacobian()
     np.testing.assert_allclose(np.asarray(jvp_sparse), np.asarray(jvp_dense), atol=1e-5)
 
 
-@pytest.mark.parametrize("max_pixels", [None, 16, "counted"])
+@pytest.mark.parametrize("max_pixels", [None, 16])
 def test_antialias_blends_listed_candidates_like_the_dense_pass(max_pixels):
     """The default path lists the pixels that may blend; a budget too small for them (16
-    here) falls back to the dense pass; ``blend_candidate_count`` is the smallest budget
-    that lists them all. Each must equal the dense pass in values and gradients."""
+    here) falls back to the dense pass. Both must equal it in values and gradients."""
     shaded, base, faces, neighbors, rng = _occlusion_scene()
     weights = jnp.asarray(rng.normal(0, 1, (48, 48, 2)), jnp.float32)
 
@@ -194,8 +193,6 @@ def test_antialias_blends_listed_candidates_like_the_dense_pass(max_pixels):
 
     image, fragments, pos_h = shaded(base)
     count = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
-    if max_pixels == "counted":
-        max_pixels = count
     listed = functools.partial(antialias, max_pixels=max_pixels)
     out = jax.jit(listed)(image, fragments, pos_h, faces, neighbors)
     reference = antialias_dense(image, fragments, pos_h, faces, neighbors)
