@@ -46,17 +46,17 @@ QUICK = dict(size=96, frames=16)
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ablations.json`` and ``ablations.md``."""
+    from bench.captures import synthesized
     from bench.speed_accuracy import _fit
     from sunstage.evaluate import evaluate
     from sunstage.io import write_json, write_text
-    from sunstage.synth.generate import config_for, synthesize
+    from sunstage.synth.generate import config_for
 
     out_dir = pathlib.Path(out_dir)
     size, frames = (QUICK["size"], QUICK["frames"]) if quick else (SIZE, FRAMES)
     work = out_dir / ("ablation_runs_quick" if quick else "ablation_runs")
     capture = out_dir / "captures" / f"standard-{frames}x{size}"
-    if not (capture / "transforms.json").is_file():
-        synthesize(config_for("standard", frames=frames, size=size), capture)
+    synthesized(config_for("standard", frames=frames, size=size), capture)
     rows = {}
     chosen = None
     for config in ("default", *ABLATIONS):

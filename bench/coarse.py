@@ -31,15 +31,14 @@ LANDMARK_NOISE_PX = 1.5
 
 
 def _capture(quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
-    from sunstage.synth.generate import config_for, synthesize
+    from bench.captures import synthesized
+    from sunstage.synth.generate import config_for
 
     if quick:
         folder, config = out_dir / "captures" / "tiny-24", config_for("tiny", frames=24, size=128)
     else:
         folder, config = out_dir / "captures" / "standard", config_for("standard")
-    if not (folder / "transforms.json").is_file():
-        synthesize(config, folder)  # resumes a partly written capture
-    return folder
+    return synthesized(config, folder)
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:

@@ -19,13 +19,12 @@ EXPECTED = {"overcast": "OVERCAST", "golden-hour": "TINTED_LIGHT"}
 
 
 def _capture(preset: str, quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
-    from sunstage.synth.generate import config_for, synthesize
+    from bench.captures import synthesized
+    from sunstage.synth.generate import config_for
 
     overrides = dict(frames=24, size=128) if quick else {}
     folder = out_dir / "captures" / f"{preset}{'-quick' if quick else ''}"
-    if not (folder / "transforms.json").is_file():
-        synthesize(config_for(preset, **overrides), folder)
-    return folder
+    return synthesized(config_for(preset, **overrides), folder)
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:

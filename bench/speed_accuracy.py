@@ -37,6 +37,8 @@ import time
 
 import numpy as np
 
+from bench.captures import older_than_capture
+
 CONFIGS = ("fast", "default", "accurate")
 PAPER_COARSE_EPOCHS = (10, 40)
 PAPER_EPOCHS = 60
@@ -52,9 +54,9 @@ def _fit(
 
     ``launcher``: the module (and its leading arguments) that runs the CLI; ``env``: extra
     environment variables. Resumable: a run that finished before (``out/run.json``) is not
-    repeated."""
+    repeated, unless the capture was rendered again since."""
     done = out / "run.json"
-    if done.is_file():
+    if not older_than_capture(done, capture):
         record = json.loads(done.read_text())
         return record["wall_s"], record["peak_rss_gb"]
     command = [sys.executable, "-m", *launcher, "fit", str(capture), "--out", str(out),
@@ -132,7 +134,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         fit_dir = work / name
         env = None
         if name == "default":
-            if not (fit_dir / "run.json").is_file():
+            if older_than_capture(fit_dir / "run.json", capture):
                 shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
             env = {CACHE_VARIABLE: str(own_cache)}
         wall, rss = _fit(capture, fit_dir, name, "--restart", env=env)
@@ -160,7 +162,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     # The photometric schedule on the default's coarse fit: the same geometry, so the two
     # photometric optimisers are compared on equal terms.
     paper_dir = work / "paper"
-    if not (paper_dir / "run.json").is_file():
+    if older_than_capture(paper_dir / "run.json", capture):
         shutil.rmtree(paper_dir, ignore_errors=True)
         shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
     config = _paper_config(work, coarse_epochs[0], epochs)

@@ -37,6 +37,8 @@ import sys
 
 import numpy as np
 
+from bench.captures import older_than_capture
+
 CONFIG = "default"
 SIZE, FRAMES = 128, 48
 SUN_ERROR_MAX_DEG = 5.0
@@ -86,14 +88,13 @@ TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
 
 
 def _capture(work: pathlib.Path, overrides: dict, seed: int, size: int, frames: int):
-    from sunstage.synth.generate import config_for, synthesize
+    from bench.captures import synthesized
+    from sunstage.synth.generate import config_for
 
     values = {"frames": frames, "size": size, "seed": seed, **TEST_FRAMES, **overrides}
     key = "_".join(f"{k}={v}" for k, v in sorted(values.items()) if k not in TEST_FRAMES)
     folder = work / "captures" / key
-    if not (folder / "transforms.json").is_file():
-        synthesize(config_for("standard", **values), folder)
-    return folder
+    return synthesized(config_for("standard", **values), folder)
 
 
 def _noisy_landmarks(capture: pathlib.Path, sigma_px: float, seed: int) -> pathlib.Path:
@@ -202,11 +203,11 @@ def _one(work, condition, label, overrides, perturbation, seed, size, frames, no
         degrees = perturbation["initial_rotation_deg"]
         fit_dir = work / "fits" / f"{name}_start{degrees}"
         launcher = ("bench.stability", str(degrees), str(seed))
-    if not (fit_dir / "run.json").is_file():  # a fit that did not finish starts over
+    if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or a stale capture's
         shutil.rmtree(fit_dir, ignore_errors=True)
     wall, _ = fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher)
     scored = fit_dir / "evaluation" / "metrics.json"
-    if scored.is_file():  # the nominal fit, met again in the next condition
+    if not older_than_capture(scored, capture):  # the nominal fit, met again in the next condition
         metrics = json.loads(scored.read_text())
     else:
         metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")

@@ -29,7 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rotation", type=float, dest="rotation_deg", help="turn (degrees)")
     parser.add_argument("--arc-frames", type=int, help="frames of an arc section (face still)")
     parser.add_argument("--renderer", choices=("mitsuba", "sunstage"), help="image renderer")
-    parser.add_argument("--spp", type=int, help="Mitsuba samples per pixel")
+    parser.add_argument("--spp", type=int, help="Mitsuba samples per pixel of training frames")
+    parser.add_argument(
+        "--test-spp", type=int, help="Mitsuba samples per pixel of the test frames (references)"
+    )
     parser.add_argument("--jpeg", type=int, dest="jpeg_quality", help="write JPEG frames")
     parser.add_argument("--noise", type=float, help="sensor noise scale (0 = none)")
     parser.add_argument(
@@ -59,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
 
     names = (
         "frames", "size", "seed", "sky", "sky_rotation", "sun_elevation", "sun_azimuth",
-        "kelvin", "rotation_deg", "arc_frames", "renderer", "spp", "jpeg_quality", "noise",
+        "kelvin", "rotation_deg", "arc_frames", "renderer", "spp", "test_spp", "jpeg_quality",
+        "noise",
         "head_fraction", "backdrop", "blink_every", "glare_every",
     )  # fmt: skip
     config = config_for(args.preset, **{name: getattr(args, name) for name in names})

@@ -65,6 +65,10 @@ class SynthConfig:
     jpeg_quality: int = 0
     texture_size: int = 512
     spp: int = 32
+    # The test frames are references to score fits against, so they are rendered near
+    # converged: at 32 spp a sky-lit test frame's Monte Carlo noise alone held PSNR to
+    # 23-30 dB (a 128² capture, against 512 spp), under what fits are asked to reach.
+    test_spp: int = 256
     max_depth: int = 3
     olat: int = 16
     other_suns: int = 8
@@ -87,6 +91,8 @@ class SynthConfig:
             problems.append("--jpeg quality must be 0 (PNG) .. 100")
         if self.spp < 1:
             problems.append("--spp must be at least 1")
+        if self.test_spp < 1:
+            problems.append("--test-spp must be at least 1")
         if self.glare_every < 0 or self.blink_every < 0:
             problems.append("blink and glare intervals must be 0 (never) or positive")
         if self.backdrop not in BACKDROPS:
@@ -101,7 +107,7 @@ class SynthConfig:
 PRESETS: dict[str, dict] = {
     "standard": {},
     "tiny": dict(
-        frames=8, size=64, texture_size=256, spp=8, max_depth=2,
+        frames=8, size=64, texture_size=256, spp=8, test_spp=64, max_depth=2,
         olat=2, other_suns=1, other_skies=1, views=2,
     ),
     "overcast": dict(sky="overcast", sun_irradiance=0.2, sky_irradiance=2.5, kelvin=6500.0),
@@ -438,6 +444,12 @@ def _to_json(value):
     raise TypeError(type(value))
 
 
+def capture_stamp(config: SynthConfig) -> dict:
+    """Return what ``synthesize`` records in ``ground_truth/config.json``: the settings a
+    capture was made with (a folder with another stamp is another capture)."""
+    return {"format_version": FORMAT_VERSION, "config": dataclasses.asdict(config)}
+
+
 def synthesize(
     config: SynthConfig,
     out: Path,
@@ -454,7 +466,7 @@ def synthesize(
     config.validate()
     out = Path(out)
     gt = out / "ground_truth"
-    stamp = {"format_version": FORMAT_VERSION, "config": dataclasses.asdict(config)}
+    stamp = capture_stamp(config)
     stamp_path = gt / "config.json"
     if stamp_path.is_file():
         if json.loads(stamp_path.read_text()) != stamp:
@@ -700,7 +712,7 @@ def _bsdf_mapping(config: SynthConfig) -> dict:
         from sunstage.synth.mitsuba_render import BSDF_MAPPING
 
         return {"renderer": "mitsuba 3 path tracer", "max_depth": config.max_depth,
-                "spp": config.spp, **BSDF_MAPPING}  # fmt: skip
+                "spp": config.spp, "test_spp": config.test_spp, **BSDF_MAPPING}  # fmt: skip
     return {"renderer": "sunstage (our JAX renderer)", "type": "blinn_phong",
             "shadow": "soft shadow map", "sky": "SH9, unshadowed"}  # fmt: skip
 
@@ -756,4 +768,5 @@ def _render(config, shot, light, camera, verts, normals, jax_head, mitsuba, sh9_
     )
     seed = (config.seed * 100003 + shot.seed) % (2**31)
     del size
-    return mitsuba.render(scene, camera, verts, normals, config.spp, seed)
+    spp = config.spp if shot.kind == "frame" else config.test_spp
+    return mitsuba.render(scene, camera, verts, normals, spp, seed)

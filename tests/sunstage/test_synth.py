@@ -122,6 +122,31 @@ def test_clear_errors(tmp_path, capsys):
     assert "colour temperature" in capsys.readouterr().err
 
 
+def test_test_frames_are_rendered_at_their_own_samples_per_pixel(tmp_path, monkeypatch, capsys):
+    """Training frames take --spp (a camera's noisy images), test frames --test-spp: they
+    are the references fits are scored against, and their Monte Carlo noise would be
+    scored as the fit's error."""
+    from sunstage.synth.mitsuba_render import MitsubaHead
+
+    samples = []
+    render = MitsubaHead.render
+
+    def counted(self, scene, camera, verts, normals, spp, seed):
+        samples.append(spp)
+        return render(self, scene, camera, verts, normals, spp, seed)
+
+    monkeypatch.setattr(MitsubaHead, "render", counted)
+    out = tmp_path / "capture"
+    args = ["synth", str(out), "--preset", "tiny", "--frames", "2", "--size", "32"]
+    assert main([*args, "--spp", "4", "--test-spp", "16"]) == 0
+    tests = len(load_capture(out).test_frames)
+    assert tests == 6 and sorted(samples) == [4] * 2 + [16] * tests
+    truth = json.loads((out / "ground_truth" / "scene.json").read_text())
+    assert (truth["bsdf_mapping"]["spp"], truth["bsdf_mapping"]["test_spp"]) == (4, 16)
+    assert main([*args, "--test-spp", "0"]) == 2
+    assert "--test-spp must be at least 1" in capsys.readouterr().err
+
+
 def test_sky_from_a_user_exr_rotated(tmp_path):
     from sunstage.capture import write_exr
     from sunstage.synth.generate import capture_sky
