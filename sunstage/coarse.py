@@ -328,10 +328,10 @@ ROBUST_LOSSES = {"cauchy": _cauchy, "pseudo_huber": _pseudo_huber}
 
 
 def _frame_residuals(frame, face, camera_params, previous, following, has_previous,
-                     has_following, model, landmarks, valid, camera,
+                     has_following, centre, model, landmarks, valid, camera,
                      config: CoarseConfig):  # fmt: skip
-    """Return one frame's residuals with the shared unknowns and its neighbours'
-    expressions fixed."""
+    """Return one frame's residuals with the shared unknowns, its neighbours' expressions
+    and ``centre``, the mean head position over the frames, fixed."""
     params = CoarseParams(
         face=face,
         frames=FrameParams(frame.rotation[None], frame.translation[None], frame.expression[None]),
@@ -353,6 +353,11 @@ def _frame_residuals(frame, face, camera_params, previous, following, has_previo
         "expression_prior": math.sqrt(config.expression_prior_weight) * frame.expression,
         "previous": jnp.where(has_previous, smooth * (frame.expression - previous), 0.0),
         "following": jnp.where(has_following, smooth * (following - frame.expression), 0.0),
+        # The sum of these squares over the frames is the positions' spread about their
+        # mean; its gradient is the same with the mean held fixed, as here.
+        "head_position": (frame.translation - centre) / config.head_sway_m
+        if config.head_sway_m > 0
+        else jnp.zeros(0, frame.translation.dtype),
     }
 
 
@@ -543,21 +548,24 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases,
 
 def _frame_residual_fn(frames_flat, model, observations, config: CoarseConfig):
     """Return ``(frame_residual, args)``: ``frame_residual(x, shared, *args_i)`` gives one
-    frame's landmark, expression-prior and smoothness residuals, with its neighbours'
-    expressions (in ``args``) taken from ``frames_flat``; ``args`` are stacked per frame."""
+    frame's landmark, expression-prior, smoothness and head-position residuals, with its
+    neighbours' expressions and the mean head position (in ``args``) taken from
+    ``frames_flat``; ``args`` are stacked per frame."""
+    frames = _unflat_frames(frames_flat)
     previous, following, has_previous, has_following = _neighbours(
-        _unflat_frames(frames_flat).expression, observations.order
+        frames.expression, observations.order
     )
+    centre = jnp.broadcast_to(jnp.mean(frames.translation, axis=0), frames.translation.shape)
 
-    def frame_residual(x, shared, prev, foll, has_p, has_f, landmarks, valid, camera):
+    def frame_residual(x, shared, prev, foll, has_p, has_f, centre, landmarks, valid, camera):
         parts = _frame_residuals(
             FrameParams(x[:3], x[3:6], x[6:]), _unflat_face(shared), _unflat_camera(shared),
-            prev, foll, has_p, has_f, model, landmarks, valid, camera, config,
+            prev, foll, has_p, has_f, centre, model, landmarks, valid, camera, config,
         )  # fmt: skip
         return jnp.concatenate([jnp.ravel(v) for v in parts.values()])
 
     args = (
-        previous, following, has_previous, has_following,
+        previous, following, has_previous, has_following, centre,
         observations.landmarks, observations.valid, observations.cameras,
     )  # fmt: skip
     return frame_residual, args

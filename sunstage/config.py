@@ -97,6 +97,13 @@ class CoarseConfig:
     # Focal-length refinement (free "camera.log_focal"): a prior on the log of the factor
     # applied to the capture's fx and fy. Phone metadata is usually within 10%.
     focal_prior_sigma: float = 0.1
+    # A person filming a selfie turn stays roughly where they stand: the head's world
+    # position gets a prior of this spread (metres) about its mean over the frames; 0
+    # turns it off. Without it, as without the scale prior, a head's size trades against
+    # its distance to every camera; with it, cameras on opposite sides of the turn place it
+    # (the standard capture's fit had the head 3.8% small and 26 mm too near every camera,
+    # and its novel views scored 18.4 dB against the true scene's 24.8-29.4).
+    head_sway_m: float = 0.02
     # Silhouette term: antialiased coverage of the head against the capture's masks (1 on
     # skin, 0 on background, ignored elsewhere), rendered at mask_resolution pixels across.
     # The weight is per pixel of that resolution, in landmark-noise units; 0 turns it off.
@@ -136,6 +143,8 @@ class CoarseConfig:
             raise ConfigError(
                 "coarse.mask_steps and mask_patience must be >= 0 and mask_levels >= 1"
             )
+        if self.head_sway_m < 0:
+            raise ConfigError("coarse.head_sway_m must be >= 0 (0 turns the prior off)")
         if self.inter_ocular_m <= 0 or self.scale_prior_sigma <= 0 or self.focal_prior_sigma <= 0:
             raise ConfigError(
                 "coarse.inter_ocular_m, scale_prior_sigma and focal_prior_sigma must be positive"

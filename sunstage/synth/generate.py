@@ -66,8 +66,9 @@ class SynthConfig:
     texture_size: int = 512
     spp: int = 32
     # The test frames are references to score fits against, so they are rendered near
-    # converged: at 32 spp a sky-lit test frame's Monte Carlo noise alone held PSNR to
-    # 23-30 dB (a 128² capture, against 512 spp), under what fits are asked to reach.
+    # converged. Monte Carlo noise alone held a sky-lit test frame's PSNR to 23-33 dB at
+    # 32 spp and to 33-42 dB at 256 (nominal stability capture seed 9, 128², measured
+    # against 512 spp; OLAT frames 40-43 and 49-51 dB): under what fits reach, then over.
     test_spp: int = 256
     max_depth: int = 3
     olat: int = 16

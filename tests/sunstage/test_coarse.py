@@ -76,6 +76,30 @@ def test_noiseless_mean_shape_is_recovered(model):
     assert np.isfinite(np.asarray(fit.params.face.identity)).all()
 
 
+def test_a_head_that_stays_put_fixes_its_distance_to_the_cameras(model):
+    """A head 6% larger than the scale prior's centre: from landmarks, a smaller head nearer
+    every camera looks almost the same, so without the head-position prior the fit stays
+    small and near; with it, the cameras around the turn place the head and fix its size."""
+    rng = np.random.default_rng(5)
+    truth, cameras = _rig(model, 12, rng)
+    truth = CoarseParams(FaceParams(truth.face.identity, jnp.asarray(np.log(1.06))), truth.frames)
+    landmarks = project_landmarks(model, truth, cameras) + jnp.asarray(
+        rng.normal(0, 0.5, (12, 68, 2)), jnp.float32
+    )
+    observations = LandmarkObservations(landmarks, jnp.ones(12, bool), cameras, jnp.arange(12))
+    errors = {}
+    for sway in (0.0, 0.02):
+        config = CoarseConfig(head_sway_m=sway, solver=SolverConfig(max_steps=30))
+        fit = coarse_fit(model, observations, config)
+        distance = np.linalg.norm(fit.params.frames.translation - truth.frames.translation, axis=1)
+        errors[sway] = (abs(float(fit.params.face.log_scale) - np.log(1.06)), np.median(distance))
+    print(errors)
+    assert errors[0.02][0] < 0.01 and errors[0.02][1] < 0.004  # 1% in size, 4 mm
+    assert errors[0.0][0] > 2 * errors[0.02][0] and errors[0.0][1] > 2 * errors[0.02][1]
+    with pytest.raises(ConfigError, match="head_sway_m"):
+        CoarseConfig(head_sway_m=-1.0)
+
+
 def test_frames_without_landmarks_and_frozen_parameters(model):
     rng = np.random.default_rng(1)
     truth, cameras = _rig(model, 6, rng)
