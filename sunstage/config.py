@@ -238,6 +238,11 @@ class PhotometricConfig:
     # Smith masking (the supplementary's microfacet ablation), same shininess parameter.
     specular_model: Literal["blinn_phong", "beckmann"] = "blinn_phong"
     shininess_grid: tuple[float, ...] = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
+    # Per-region k_s is pulled toward the all-regions value with the weight of this many
+    # average samples, so a region the capture barely saw keeps a plain skin's specular: on
+    # one nominal stability capture the neck's least-squares k_s came out 53 at shininess
+    # 128 (the others 0.004-0.03), and every test frame lit the neck with a glare.
+    specular_prior_samples: float = 200.0
     # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun;
     # a ridge on bands 1-2 (relative to the mean normal-equation diagonal) keeps the sky
     # from taking up the sun's low-frequency part (the paper's sky regularisers' role).
@@ -304,8 +309,8 @@ class PhotometricConfig:
             )
         if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
-        if self.sky_ridge < 0:
-            raise ConfigError("photometric.sky_ridge must be >= 0")
+        if self.sky_ridge < 0 or self.specular_prior_samples < 0:
+            raise ConfigError("photometric.sky_ridge and specular_prior_samples must be >= 0")
         if self.robust_scale <= 0 or self.sun_robust_scale <= 0 or self.albedo_smoothness < 0:
             raise ConfigError(
                 "photometric.robust_scale > 0, sun_robust_scale > 0 and albedo_smoothness >= 0"

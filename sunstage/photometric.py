@@ -97,15 +97,16 @@ class LinearSolve(eqx.Module):
     sun_colour: bool | Bool[Array, ""]
     sky_ridge: float
     albedo_smoothness: float
+    specular_prior_samples: float
 
     @classmethod
     def of(cls, config: PhotometricConfig, traced: bool = False) -> LinearSolve:
         if traced:
             return cls(jnp.asarray(SPECULAR_NAMES.index(config.specular_model), jnp.int32),
                        jnp.asarray(config.sun_colour), config.sky_ridge,
-                       config.albedo_smoothness)  # fmt: skip
+                       config.albedo_smoothness, config.specular_prior_samples)  # fmt: skip
         return cls(config.specular_model, config.sun_colour, config.sky_ridge,
-                   config.albedo_smoothness)  # fmt: skip
+                   config.albedo_smoothness, config.specular_prior_samples)  # fmt: skip
 
 
 def _branch(flag, on_true, on_false, *operands):
@@ -496,10 +497,14 @@ def _grey_sun(gram, rhs, ridge):
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
                    n_regions: int, grid, per_region,
-                   specular_model="blinn_phong"):  # fmt: skip
+                   specular_model="blinn_phong", prior_samples=0.0):  # fmt: skip
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost.
 
+    Each region's ``k_s`` is pulled toward the all-regions value at the same exponent by a
+    prior weighing as much as ``prior_samples`` samples of average lobe energy (a ridge:
+    ``k = (num + w k_all) / (den + w)``), and its cost counts the prior too. A region with
+    few samples then stays near the pooled value, and one with none takes it.
     ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
     sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
@@ -524,9 +529,12 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         den = jax.ops.segment_sum(
             (robust[..., None] * basis * basis).sum(-1).reshape(-1), region.reshape(-1), groups
         )
-        k = jnp.maximum(num / jnp.maximum(den, 1e-12), 0.0)
-        # Cost change from adding k * basis: k^2 den - 2 k num (the rest is common).
-        cost = k * k * den - 2.0 * k * num
+        pooled = jnp.maximum(jnp.sum(num) / jnp.maximum(jnp.sum(den), 1e-12), 0.0)
+        weight = prior_samples * jnp.sum(den) / jnp.maximum(jnp.sum(robust), 1e-12)
+        k = jnp.maximum((num + weight * pooled) / jnp.maximum(den + weight, 1e-12), 0.0)
+        # Cost change from adding k * basis, plus the prior's w (k - k_all)^2 (the rest is
+        # common to every exponent).
+        cost = k * k * den - 2.0 * k * num + weight * (k - pooled) ** 2
         better = cost < best_cost
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, k, best_k)
@@ -830,7 +838,8 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
     albedo_px, _, _ = _px(reflectance, samples)
     k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
                                     robust, n_regions, shininess_grid, per_region,
-                                    config.specular_model)  # fmt: skip
+                                    config.specular_model,
+                                    config.specular_prior_samples)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
 
     def solved(exposure):

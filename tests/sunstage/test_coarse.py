@@ -206,7 +206,10 @@ def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
             if name.startswith("silhouette"):
                 accepted.append((step, cost))
 
-        config = CoarseConfig(mask_steps=30, mask_patience=patience)
+        # Without the head-position prior: on these six frames it keeps a slow descent
+        # going (each step lowers the cost), so whether a pass meets two rejections in a
+        # row before its 30 steps varied between runs, and the rule would go untested.
+        config = CoarseConfig(mask_steps=30, mask_patience=patience, head_sway_m=0.0)
         return coarse_fit(model, observations, config, masks=masks, progress=progress), accepted
 
     patient, patient_steps = fit(2)

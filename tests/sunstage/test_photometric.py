@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -250,6 +251,48 @@ def test_the_albedo_prior_averages_each_texels_neighbours_inside_the_map(size):
     count = sum(inside[w] for w in windows)
     mean = np.asarray(photometric._neighbourhood_mean(jnp.asarray(image)))
     np.testing.assert_allclose(mean, total / count[..., None], rtol=1e-6)
+
+
+def test_a_region_with_few_samples_keeps_near_the_pooled_specular():
+    """Two regions with thousands of samples of k_s 0.03 and one with four samples far from
+    the highlight, a little brighter than the diffuse: alone, least squares explains them
+    with a k_s hundreds of times too large (the neck's 53 on one capture); the prior keeps
+    it near the pooled value and leaves the well-seen regions as they were."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    counts = (3000, 3000, 4)
+    count = sum(counts)
+    normal = np.tile([0.0, 0.0, 1.0], (1, count, 1)).astype(np.float32)
+    light = np.asarray([0.0, 0.6, 0.8], np.float32)
+    # Views spread around the mirror direction, so the lobe's value varies per sample.
+    view = rng.normal([0.0, -0.6, 0.8], 0.25, (1, count, 3)).astype(np.float32)
+    region = np.repeat(np.arange(3), counts)[None].astype(np.int32)
+    view[region == 2] = light  # the half vector 37 degrees off the normal: a faint lobe
+    view /= np.linalg.norm(view, axis=-1, keepdims=True)
+    zeros = np.zeros((1, count, 3), np.float32)
+    samples = photometric.Samples(
+        color=zeros, uv=np.zeros((1, count, 2), np.float32), normal=normal, dp_du=zeros,
+        dp_dv=zeros, view=view, points=zeros, region=region,
+        weight=np.ones((1, count), np.float32),
+    )  # fmt: skip
+    samples = jax.tree.map(jnp.asarray, samples)
+    lighting = photometric.Lighting(jnp.asarray(light), jnp.ones(3), jnp.zeros((9, 3)))
+    _, lobe = photometric._sun_terms(samples, samples.normal, lighting.sun_direction,
+                                     jnp.full((1, count), 32.0))  # fmt: skip
+    noise = rng.normal(0, 0.02, (1, count, 3)) + np.where(region == 2, 0.05, 0.0)[..., None]
+    color = jnp.asarray(0.03 * np.asarray(lobe)[..., None] + noise, jnp.float32)
+    samples = dataclasses.replace(samples, color=color)
+    albedo = jnp.zeros((1, count, 3))
+    args = (samples, samples.normal, albedo, lighting, jnp.ones((1, count)), jnp.ones(1),
+            jnp.ones((1, count)), 3, (32.0,), True)  # fmt: skip
+    alone, _ = photometric.solve_specular(*args, prior_samples=0.0)
+    held, _ = photometric.solve_specular(*args, prior_samples=200.0)
+    alone, held = np.asarray(alone), np.asarray(held)
+    assert alone[2] > 100 * alone[0]
+    assert abs(held[2] - held[0]) < 0.2 * alone[2] and held[2] < 3 * held[0]
+    np.testing.assert_allclose(held[:2], alone[:2], rtol=0.05)
+    np.testing.assert_allclose(held[:2], 0.03, rtol=0.1)
 
 
 def test_the_wider_robust_scale_holds_while_the_sun_is_free():
