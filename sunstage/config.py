@@ -242,8 +242,9 @@ class PhotometricConfig:
     # average samples, so a region the capture barely saw keeps a plain skin's specular: on
     # one nominal stability capture the neck's least-squares k_s came out 53 at shininess
     # 128 (the others 0.004-0.03), and every test frame lit the neck with a glare (20 and
-    # 200 both gave it 0.015). At 200 a 12-frame test capture's per-frame exposure
-    # lost 0.5 dB of held-out PSNR, its regions having a few hundred samples each.
+    # 200 both gave it 0.015). At 200 a 12-frame test capture's per-frame exposure won its
+    # selection by 0.05 dB of held-out PSNR, under the 0.1 dB margin (its regions have a
+    # few hundred samples each); at 20 it wins by more than the margin.
     specular_prior_samples: float = 20.0
     # Sky: SH order 2 (9 coefficients per channel) radiance, solved jointly with the sun;
     # a ridge on bands 1-2 (relative to the mean normal-equation diagonal) keeps the sky

@@ -63,8 +63,7 @@ def run(args: argparse.Namespace) -> int:
     names = (
         "frames", "size", "seed", "sky", "sky_rotation", "sun_elevation", "sun_azimuth",
         "kelvin", "rotation_deg", "arc_frames", "renderer", "spp", "test_spp", "jpeg_quality",
-        "noise",
-        "head_fraction", "backdrop", "blink_every", "glare_every",
+        "noise", "head_fraction", "backdrop", "blink_every", "glare_every",
     )  # fmt: skip
     config = config_for(args.preset, **{name: getattr(args, name) for name in names})
     console = Console(stderr=True)
