@@ -16,6 +16,7 @@ ORDER = (
     "speed_accuracy",
     "ablations",
     "stability",
+    "ceilings",
     "presets",
     "photometric",
     "coarse",
@@ -89,6 +90,12 @@ def _ablations(result: dict) -> list[str]:
     return table(result).splitlines()
 
 
+def _ceilings(result: dict) -> list[str]:
+    from bench.ceilings import table
+
+    return table(result).splitlines()
+
+
 def _stability(result: dict) -> list[str]:
     summary = result["summary"]
     lines = [
@@ -136,6 +143,7 @@ SPECIAL = {
     "speed_accuracy": _speed_accuracy,
     "ablations": _ablations,
     "stability": _stability,
+    "ceilings": _ceilings,
     "presets": _presets,
 }
 

@@ -27,6 +27,7 @@ BENCHMARKS = (
     "presets",
     "ablations",
     "stability",
+    "ceilings",
 )
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 

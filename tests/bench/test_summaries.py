@@ -1,6 +1,6 @@
 """The benchmarks' summaries: stability rates, the ablation table, the report page."""
 
-from bench import ablations, photometric, report, stability
+from bench import ablations, ceilings, photometric, report, stability
 
 
 def _run(condition, level, seed, success, flags, nominal=False, capture="c"):
@@ -79,3 +79,29 @@ def test_hdri_scores_are_grouped_by_the_map_that_lit_each_frame():
         {"file_path": "test/relight_env_02.png", "group": "hdri", "psnr_aligned": 25.0},
     ]
     assert photometric.hdri_scores_by_map(transforms, frames) == {"city": 26.0, "night_sky": 20.0}
+
+
+def test_ceilings_average_each_scene_and_split_the_gap():
+    def scores(relight, olat, normal=None):
+        return {"relight": relight, "olat": olat, "sun": relight, "hdri": relight,
+                "sun_error_deg": 1.0, "normal_error_deg": normal,
+                "albedo_si_rmse": None}  # fmt: skip
+
+    rows = [
+        {"seed": 0, "fit": scores(26.0, 24.0, 6.0), "true_geometry": scores(27.0, 27.0, 3.0),
+         "true_scene": scores(29.0, 30.0, 3.0)},
+        {"seed": 1, "fit": scores(28.0, 26.0, 4.0), "true_geometry": scores(28.0, 28.0, 3.0),
+         "true_scene": scores(29.0, 29.0)},
+    ]  # fmt: skip
+    summary = ceilings.summary(rows)
+    assert summary["mean"]["fit"]["olat"] == 25.0
+    assert summary["mean"]["true_scene"]["normal_error_deg"] == 3.0  # the one it has
+    assert summary["mean"]["fit"]["albedo_si_rmse"] is None
+    assert summary["gaps"]["olat"] == {"geometry_db": 2.5, "reflectance_and_light_db": 2.0}
+    assert summary["gaps"]["relight"] == {"geometry_db": 0.5, "reflectance_and_light_db": 1.5}
+    result = {"summary": summary, "capture": {"frames": 48, "size": 128}}
+    text = ceilings.table(result)
+    assert "Means over 2 nominal captures (48 frames at 128²)" in text
+    assert "| photometric stage on the true geometry | 27.50 | 27.50 |" in text
+    assert "| the coarse geometry (true geometry − fit) | +0.50 | +2.50 |" in text
+    assert text.count("–") == 3  # albedo for the three scenes
