@@ -209,7 +209,10 @@ def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
         # Without the head-position prior: on these six frames it keeps a slow descent
         # going (each step lowers the cost), so whether a pass meets two rejections in a
         # row before its 30 steps varied between runs, and the rule would go untested.
-        config = CoarseConfig(mask_steps=30, mask_patience=patience, head_sway_m=0.0)
+        # 40 steps: where the descent ends varies with the environment too (on this
+        # session's machine the first rejection came at step 31 under pytest and 27 in a
+        # plain script; the last session's CI had it before 30).
+        config = CoarseConfig(mask_steps=40, mask_patience=patience, head_sway_m=0.0)
         return coarse_fit(model, observations, config, masks=masks, progress=progress), accepted
 
     patient, patient_steps = fit(2)
