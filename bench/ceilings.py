@@ -58,13 +58,13 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     for seed in seeds:
         nominal = stability._one(work, "nominal", "nominal", {}, {}, seed, size, frames, True,
                                  _fit)  # fmt: skip
-        capture = stability._capture(work, {}, seed, size, frames)
+        capture = work / "captures" / nominal["capture"]  # the one _one synthesized
         dirs = {
             "fit": work / "fits" / nominal["capture"],
             "true_geometry": work / "ceilings" / capture.name / "true_geometry",
             "true_scene": work / "ceilings" / capture.name / "true_scene",
         }
-        _true_scenes(capture, dirs["true_scene"], dirs["true_geometry"], _fit)
+        _true_scenes(capture, dirs["true_scene"], dirs["true_geometry"], stability.CONFIG, _fit)
         rows.append({"seed": seed, "capture": capture.name,
                      **{scene: _scores(dirs[scene], capture) for scene in SCENES}})  # fmt: skip
     result = {
@@ -80,10 +80,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     return result
 
 
-def _true_scenes(capture, scene_dir, geometry_dir, fit) -> None:
-    """Write the true scene as a fit, and fit the photometric stage on its geometry."""
+def _true_scenes(capture, scene_dir, geometry_dir, config: str, fit) -> None:
+    """Write the true scene as a fit, and fit the photometric stage (``config``) on its
+    geometry."""
     from bench.captures import older_than_capture
-    from bench.stability import CONFIG
     from sunstage.truth_fit import write_truth_fit
 
     if older_than_capture(scene_dir / "fit.json", capture):
@@ -93,7 +93,7 @@ def _true_scenes(capture, scene_dir, geometry_dir, fit) -> None:
         shutil.rmtree(geometry_dir, ignore_errors=True)
         (geometry_dir / "coarse").mkdir(parents=True)
         shutil.copy(scene_dir / "coarse" / "params.npz", geometry_dir / "coarse" / "params.npz")
-    fit(capture, geometry_dir, CONFIG, "--stage", "photometric", "--restart")
+    fit(capture, geometry_dir, config, "--stage", "photometric", "--restart")
 
 
 def _scores(fit_dir: pathlib.Path, capture: pathlib.Path) -> dict:
