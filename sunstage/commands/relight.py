@@ -269,11 +269,12 @@ def edited(scene, args):
         albedo = _painted(albedo, args.albedo_paint)
     if args.ks_scale < 0 or args.shininess_scale <= 0:
         raise SunstageError("--ks-scale must be >= 0 and --shininess-scale > 0")
-    new = type(refl)(
-        jnp.asarray(albedo),
-        refl.k_s * args.ks_scale,
-        refl.shininess * args.shininess_scale,
-        refl.displacement,
+    # The rest (the specular lobe) as the fit has it.
+    new = dataclasses.replace(
+        refl,
+        albedo=jnp.asarray(albedo),
+        k_s=refl.k_s * args.ks_scale,
+        shininess=refl.shininess * args.shininess_scale,
     )
     return dataclasses.replace(scene, reflectance=new)
 

@@ -222,6 +222,24 @@ def test_soften_zero_is_the_hard_sun_and_a_wider_sun_softens_the_shadows(fit_dir
     assert steepest(renders["wide"]) < steepest(renders["plain"])
 
 
+def test_relight_renders_with_the_fits_lobe(fit_dir, tmp_path):
+    """The same fit relit with the Beckmann lobe differs from it with Blinn-Phong: the
+    relight command's material edits (applied to every relight) keep the fit's lobe."""
+    import shutil
+
+    fit = tmp_path / "fit"
+    shutil.copytree(fit_dir, fit)
+    record = json.loads((fit / "fit.json").read_text())
+    record["reflectance"]["specular_model"] = "beckmann"
+    (fit / "fit.json").write_text(json.dumps(record))
+    images = []
+    for directory in (fit_dir, fit):
+        out = tmp_path / f"r{len(images)}.exr"
+        assert main(["relight", str(directory), "--out", str(out), "--ks-scale", "2"]) == 0
+        images.append(read_exr(out))
+    assert np.abs(images[0] - images[1]).max() > 0.01
+
+
 def test_relight_options_change_the_image_as_asked(fit_dir, tmp_path):
     def render(*options, suffix=".exr"):
         out = tmp_path / f"r{len(list(tmp_path.iterdir()))}{suffix}"
