@@ -232,8 +232,12 @@ class PhotometricConfig:
     settle_max_alternations: int = 8
     sun_colour: bool = True  # free sun RGB; false: grey (one intensity)
     exposure: bool = True  # a gain per frame
-    # Specular: one (k_s, s) for all skin ("global") or one per face region ("region").
-    specular: Literal["global", "region"] = "region"
+    # Specular: one (k_s, s) for all skin ("global"), one per face region ("region"), or per
+    # region with k_s scaled per texel of a specular_texture_size² map ("texel"; each texel
+    # pulled toward its region's k_s with the weight of specular_texel_prior samples).
+    specular: Literal["global", "region", "texel"] = "region"
+    specular_texture_size: int = 64
+    specular_texel_prior: float = 20.0
     # The lobe: energy-normalised Blinn-Phong (the paper's), or Beckmann microfacet with
     # Smith masking (the supplementary's microfacet ablation), same shininess parameter.
     specular_model: Literal["blinn_phong", "beckmann"] = "blinn_phong"
@@ -312,8 +316,15 @@ class PhotometricConfig:
             )
         if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
-        if self.sky_ridge < 0 or self.specular_prior_samples < 0:
-            raise ConfigError("photometric.sky_ridge and specular_prior_samples must be >= 0")
+        if self.sky_ridge < 0 or self.specular_prior_samples < 0 or self.specular_texel_prior < 0:
+            raise ConfigError(
+                "photometric.sky_ridge, specular_prior_samples and specular_texel_prior must "
+                "be >= 0"
+            )
+        if self.specular == "texel" and self.solver != "alternating":
+            raise ConfigError('photometric.specular = "texel" needs solver = "alternating"')
+        if self.specular_texture_size not in (8, 16, 32, 64, 128, 256, 512):
+            raise ConfigError("photometric.specular_texture_size must be a power of two, 8..512")
         if self.robust_scale <= 0 or self.sun_robust_scale <= 0 or self.albedo_smoothness < 0:
             raise ConfigError(
                 "photometric.robust_scale > 0, sun_robust_scale > 0 and albedo_smoothness >= 0"

@@ -4,8 +4,9 @@ The options in ``photometric.select`` are decided one after another (greedy, in 
 listed) by fitting each alternative on a reduced problem and scoring it on the frames the
 fit holds out (``photometric.holdout_every``): the held-out skin samples' PSNR, each
 held-out frame with its own exposure. A richer alternative (a later value in
-:data:`OPTIONS`) must beat the simpler one by ``select_margin_db`` to be chosen; options of
-equal size (``specular_model``) take the better score.
+:data:`OPTIONS`) must beat the pick so far (the simplest, or a richer one that beat it) by
+``select_margin_db`` to be chosen; options of equal size (``specular_model``) take the
+better score.
 
 The reduced problem keeps every held-out frame and evenly spaced training frames, up to
 ``select_frames`` in all, ``select_samples`` samples per frame, one texture
@@ -30,7 +31,7 @@ from sunstage.config import PhotometricConfig
 
 # Each option's alternatives, simplest first.
 OPTIONS: dict[str, tuple] = {
-    "specular": ("global", "region"),
+    "specular": ("global", "region", "texel"),
     "displacement": (False, True),
     "exposure": (False, True),
     "sun_colour": (False, True),
@@ -123,9 +124,12 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
         results = {}
         for value in OPTIONS[name]:
             results[value] = score(dataclasses.replace(current, **{name: value}))
-        simple, rich = OPTIONS[name]
+        # Each richer alternative must beat the pick so far by the margin.
         margin = 0.0 if name in _SAME_SIZE else config.select_margin_db
-        pick = rich if results[rich] > results[simple] + margin else simple
+        pick = OPTIONS[name][0]
+        for value in OPTIONS[name][1:]:
+            if results[value] > results[pick] + margin:
+                pick = value
         chosen[name] = pick
         current = dataclasses.replace(current, **{name: pick})
         scores[name] = {str(v).lower(): round(s, 3) for v, s in results.items()}

@@ -98,15 +98,18 @@ class LinearSolve(eqx.Module):
     sky_ridge: float
     albedo_smoothness: float
     specular_prior_samples: float
+    specular_texel_prior: float
 
     @classmethod
     def of(cls, config: PhotometricConfig, traced: bool = False) -> LinearSolve:
         if traced:
             return cls(jnp.asarray(SPECULAR_NAMES.index(config.specular_model), jnp.int32),
                        jnp.asarray(config.sun_colour), config.sky_ridge,
-                       config.albedo_smoothness, config.specular_prior_samples)  # fmt: skip
+                       config.albedo_smoothness, config.specular_prior_samples,
+                       config.specular_texel_prior)  # fmt: skip
         return cls(config.specular_model, config.sun_colour, config.sky_ridge,
-                   config.albedo_smoothness, config.specular_prior_samples)  # fmt: skip
+                   config.albedo_smoothness, config.specular_prior_samples,
+                   config.specular_texel_prior)  # fmt: skip
 
 
 def _branch(flag, on_true, on_false, *operands):
@@ -155,14 +158,17 @@ class Lighting(eqx.Module):
 
 class Reflectance(eqx.Module):
     """UV albedo ``(T, T, 3)`` (linear), per-region ``k_s`` and shininess ``(R,)``, a UV
-    displacement map ``(T, T)`` in metres along the normal (row 0 at v = 1), and which
-    specular lobe ``k_s`` and shininess parametrise (``renderer.shading.SPECULAR_MODELS``)."""
+    displacement map ``(T, T)`` in metres along the normal (row 0 at v = 1), which
+    specular lobe ``k_s`` and shininess parametrise (``renderer.shading.SPECULAR_MODELS``),
+    and, with per-texel specular, a UV map ``(K, K)`` that scales each texel's region
+    ``k_s`` (None: 1 everywhere)."""
 
     albedo: Float[Array, "T T 3"]
     k_s: Float[Array, " R"]
     shininess: Float[Array, " R"]
     displacement: Float[Array, "T T"]
     specular_model: str = eqx.field(static=True, default="blinn_phong")
+    k_s_scale: Float[Array, "K K"] | None = None
 
 
 class SceneFit(eqx.Module):
@@ -497,7 +503,7 @@ def _grey_sun(gram, rhs, ridge):
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
                    n_regions: int, grid, per_region,
-                   specular_model="blinn_phong", prior_samples=0.0):  # fmt: skip
+                   specular_model="blinn_phong", prior_samples=0.0, scale_px=1.0):  # fmt: skip
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost.
 
@@ -505,7 +511,9 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     prior weighing as much as ``prior_samples`` samples of average lobe energy (a ridge:
     ``k = (num + w k_all) / (den + w)``), and its cost counts the prior too. A region with
     few samples then stays near the pooled value, and one with none takes it.
-    ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
+    ``per_region``: a Python bool, or a traced one (model selection's candidates).
+    ``scale_px``: the per-texel ``k_s`` scale at the samples, which the regions' ``k_s``
+    multiplies (1: none)."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
     sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     diffuse = (
@@ -522,7 +530,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     for s in grid:
         _, lobe = _sun_terms(samples, normal, lighting.sun_direction,
                              jnp.full(normal.shape[:2], s), specular_model)  # fmt: skip
-        basis = exposure[:, None, None] * sun * lobe[..., None]  # (N, M, 3)
+        basis = exposure[:, None, None] * sun * (lobe * scale_px)[..., None]  # (N, M, 3)
         num = jax.ops.segment_sum(
             (robust[..., None] * basis * residual).sum(-1).reshape(-1), region.reshape(-1), groups
         )
@@ -540,6 +548,32 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         best_k = jnp.where(better, k, best_k)
         best_s = jnp.where(better, s, best_s)
     return jnp.where(per_region, best_k, best_k[0]), jnp.where(per_region, best_s, best_s[0])
+
+
+@eqx.filter_jit
+def solve_specular_texels(samples, normal, albedo_px, lighting, k_s_px, shininess_px,
+                          visibility, exposure, robust, size: int, prior_samples: float,
+                          specular_model="blinn_phong"):  # fmt: skip
+    """Return the ``(size, size)`` per-texel scale of the regions' ``k_s`` (``k_s_px``, with
+    ``shininess_px``) that best explains the samples, all else fixed.
+
+    Per texel, ``c = (sum w b r + p e) / (sum w b^2 + p e)`` over the samples splatted to
+    it, with ``b`` the specular at the region's ``k_s``, ``r`` the colour less the diffuse,
+    ``e`` the mean ``b^2`` over all samples and ``p = prior_samples``: a texel few highlights
+    fell on keeps its region's ``k_s`` (``c = 1``), and one none fell on takes it exactly.
+    """
+    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px,
+                             specular_model)  # fmt: skip
+    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
+    diffuse = albedo_px / math.pi * (sun * cos_l[..., None]
+                                     + sh9_irradiance(lighting.sky_sh, normal))  # fmt: skip
+    residual = samples.color - exposure[:, None, None] * diffuse
+    basis = exposure[:, None, None] * sun * (k_s_px * lobe)[..., None]  # (N, M, 3)
+    num = _splat(samples.uv, jnp.sum(basis * residual, -1, keepdims=True), robust, size)[..., 0]
+    den = _splat(samples.uv, jnp.sum(basis * basis, -1, keepdims=True), robust, size)[..., 0]
+    energy = jnp.sum(robust * jnp.sum(basis * basis, -1)) / jnp.maximum(jnp.sum(robust), 1e-12)
+    prior = prior_samples * jnp.maximum(energy, 1e-20)
+    return jnp.maximum((num + prior) / (den + prior), 0.0)
 
 
 @eqx.filter_jit
@@ -801,11 +835,19 @@ def _displacement_steps(displacement, opt_state, samples, albedo_px, lighting, k
 
 def _px(reflectance: Reflectance, samples: Samples):
     """Return per-sample ``(albedo (N, M, 3), k_s (N, M), shininess (N, M))``."""
+    k_s = reflectance.k_s[samples.region]
+    if reflectance.k_s_scale is not None:
+        k_s = k_s * _texel_scale(reflectance.k_s_scale, samples)
     return (
         sample_texture(reflectance.albedo, samples.uv),
-        reflectance.k_s[samples.region],
+        k_s,
         reflectance.shininess[samples.region],
     )
+
+
+def _texel_scale(k_s_scale, samples: Samples):
+    """Return the per-texel ``k_s`` scale ``(K, K)`` at the samples ``(N, M)``."""
+    return sample_texture(k_s_scale[..., None], samples.uv)[..., 0]
 
 
 @eqx.filter_jit
@@ -823,11 +865,13 @@ def _cost_and_prediction(samples, normal, reflectance, lighting, visibility, exp
 @eqx.filter_jit
 def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure, robust, train,
                    config: LinearSolve, n_regions: int, shininess_grid: tuple[float, ...],
-                   per_region, fit_exposure):  # fmt: skip
+                   per_region, fit_exposure, per_texel=False):  # fmt: skip
     """Return ``(reflectance, lighting, exposure, observed)`` after one pass of the closed-form
-    solves: sun RGB and sky, albedo, specular, exposure (each given the others).
+    solves: sun RGB and sky, albedo, specular (per region, then per texel), exposure (each
+    given the others).
 
-    ``per_region`` and ``fit_exposure``: Python bools, or traced ones (``LinearSolve``)."""
+    ``per_region``, ``fit_exposure`` and ``per_texel``: Python bools, or traced ones
+    (``LinearSolve``); ``per_texel`` needs ``reflectance.k_s_scale``."""
     albedo_px, k_s_px, s_px = _px(reflectance, samples)
     sun_rgb, sky = solve_light(samples, normal, albedo_px, k_s_px, s_px, visibility, exposure,
                                lighting.sun_direction, robust, config)  # fmt: skip
@@ -836,11 +880,23 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
                                     exposure, robust, reflectance.albedo, config)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
     albedo_px, _, _ = _px(reflectance, samples)
+    scale_px = 1.0
+    if reflectance.k_s_scale is not None:
+        scale_px = _texel_scale(reflectance.k_s_scale, samples)
     k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
                                     robust, n_regions, shininess_grid, per_region,
-                                    config.specular_model,
-                                    config.specular_prior_samples)  # fmt: skip
+                                    config.specular_model, config.specular_prior_samples,
+                                    scale_px)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
+    if reflectance.k_s_scale is not None:
+        region_k_s = reflectance.k_s[samples.region]
+        texels = solve_specular_texels(
+            samples, normal, albedo_px, lighting, region_k_s, reflectance.shininess[samples.region],
+            visibility, exposure, robust, reflectance.k_s_scale.shape[0],
+            config.specular_texel_prior, config.specular_model,
+        )  # fmt: skip
+        scale = jnp.where(per_texel, texels, jnp.ones_like(texels))
+        reflectance = eqx.tree_at(lambda r: r.k_s_scale, reflectance, scale)
 
     def solved(exposure):
         albedo_px, k_s_px, s_px = _px(reflectance, samples)
@@ -907,12 +963,18 @@ def photometric_fit(
     resumed = saver.load() if saver else None
     solve = LinearSolve.of(config, traced_options)
     lobe = solve.specular_model
-    per_region, fit_exposure = config.specular == "region", config.exposure
+    per_region, fit_exposure = config.specular in ("region", "texel"), config.exposure
+    per_texel = config.specular == "texel"
     # A Reflectance's lobe name is static: with traced options every candidate's carries
     # the same (not a lobe's, so that reading it fails), and the fit's is set at the end.
     lobe_name = "traced" if traced_options else config.specular_model
+    # Every candidate of a selection carries the per-texel map (ones unless it is chosen),
+    # so that all share one compilation.
+    texel_map = per_texel or traced_options
     if traced_options:
         per_region, fit_exposure = jnp.asarray(per_region), jnp.asarray(fit_exposure)
+        per_texel = jnp.asarray(per_texel)
+    k_s_size = config.specular_texture_size
 
     # 1. Sun direction search.
     tick = time.perf_counter()
@@ -940,6 +1002,7 @@ def photometric_fit(
         shininess=jnp.full(n_regions, 16.0),
         displacement=jnp.zeros((size, size)),
         specular_model=lobe_name,
+        k_s_scale=jnp.ones((k_s_size, k_s_size)) if texel_map else None,
     )
     lighting = Lighting(direction, jnp.ones(3), jnp.zeros((9, 3)))
     normal = samples.normal
@@ -981,6 +1044,7 @@ def photometric_fit(
         reflectance = Reflectance(
             *(jnp.asarray(resumed[k]) for k in ("albedo", "k_s", "shininess", "displacement")),
             specular_model=lobe_name,
+            k_s_scale=jnp.asarray(resumed["k_s_scale"]) if texel_map else None,
         )
         exposure, robust = jnp.asarray(resumed["exposure"]), jnp.asarray(resumed["robust"])
         observed = jnp.asarray(resumed["observed"])
@@ -1042,7 +1106,7 @@ def photometric_fit(
             reflectance, lighting, exposure, observed = timed(
                 "linear_blocks", _linear_blocks, level_samples, cut(normal), reflectance,
                 lighting, cut(visibility), exposure, robust, train, solve, n_regions,
-                config.shininess_grid, per_region, fit_exposure,
+                config.shininess_grid, per_region, fit_exposure, per_texel,
             )  # fmt: skip
             # Displacement: a few Adam steps per alternation through the shading normals, so
             # that the sun direction is estimated on corrected normals (the coarse mesh's normals
@@ -1112,6 +1176,7 @@ def photometric_fit(
                 "sun_direction": lighting.sun_direction, "sun_rgb": lighting.sun_rgb,
                 "sky_sh": lighting.sky_sh, "albedo": reflectance.albedo, "k_s": reflectance.k_s,
                 "shininess": reflectance.shininess, "displacement": reflectance.displacement,
+                **({} if reflectance.k_s_scale is None else {"k_s_scale": reflectance.k_s_scale}),
                 "exposure": exposure, "robust": robust, "observed": observed, "damping": damping,
                 "shadow_budget": shadows.budget,
                 **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))},

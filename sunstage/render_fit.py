@@ -260,7 +260,7 @@ class FitRenderer:
         shadow_resolution: int | None = None,
         supersample: int = 1,
     ):
-        from sunstage.scene_io import region_maps
+        from sunstage.scene_io import region_maps, texel_scale
 
         if int(supersample) < 1:
             raise ValueError(f"supersample must be a positive integer, got {supersample}")
@@ -273,6 +273,7 @@ class FitRenderer:
             np.asarray(reflectance.k_s),
             np.asarray(reflectance.shininess),
         )
+        specular = specular * texel_scale(reflectance, albedo.shape[0])
         self.assets = SceneAssets(
             faces=jnp.asarray(model.faces),
             uv_faces=jnp.asarray(model.uv_faces),

@@ -3,8 +3,9 @@
 Everything a user or another tool needs without importing the package:
 
 - ``fit.json``: lighting (sun direction toward the sun, sun RGB irradiance, sky SH9),
-  per-region specular, per-frame exposure, diagnostics (flags, sun-direction uncertainty),
-  timings per stage and in total, the resolved config and the solver history;
+  per-region specular (and the size of a per-texel k_s scale), per-frame exposure,
+  diagnostics (flags, sun-direction uncertainty), timings per stage and in total, the
+  resolved config and the solver history;
 - ``maps/{albedo,specular,shininess,displacement,normal}.exr`` (linear, float) and ``.png``
   previews (albedo and normal sRGB/encoded; scalar maps normalised);
 - ``mesh/head.obj`` + ``head.mtl`` (UVs, the albedo texture) and ``head.ply``: the fitted
@@ -40,6 +41,15 @@ def region_maps(model, size: int, names: tuple[str, ...], *values: np.ndarray) -
             out[masks[list(model.region_names).index(names[r])]] = float(per_region[r])
         maps.append(out)
     return maps
+
+
+def texel_scale(reflectance, size: int) -> np.ndarray:
+    """Return the per-texel ``k_s`` scale of ``reflectance`` resampled to ``(size, size)``
+    (bilinear; ones where it has none), to multiply a :func:`region_maps` ``k_s`` map."""
+    if reflectance.k_s_scale is None:
+        return np.ones((size, size), np.float32)
+    scale = jnp.asarray(reflectance.k_s_scale, jnp.float32)
+    return np.asarray(jax.image.resize(scale, (size, size), "linear"))
 
 
 def uv_normal_map(model, verts: np.ndarray, displacement: np.ndarray) -> np.ndarray:
@@ -130,6 +140,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
     k_s = np.asarray(refl.k_s)
     shininess = np.asarray(refl.shininess)
     specular, shine = region_maps(model, size, fit.regions, k_s, shininess)
+    specular = specular * texel_scale(refl, size)
     normal = uv_normal_map(model, neutral_verts, displacement)
     maps = directory / "maps"
     write_exr(maps / "albedo.exr", albedo)
@@ -188,6 +199,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
         "sun_direction": np.asarray(fit.lighting.sun_direction),
         "sun_rgb": np.asarray(fit.lighting.sun_rgb), "sky_sh": np.asarray(sky),
         "exposure": np.asarray(fit.exposure),
+        **({} if refl.k_s_scale is None else {"k_s_scale": np.asarray(refl.k_s_scale)}),
     })  # fmt: skip
     record = {
         "format_version": 1,
@@ -206,6 +218,9 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
             "k_s": k_s.round(6).tolist(),
             "shininess": shininess.round(3).tolist(),
             "texture_size": size,
+            # k_s per texel: the region's k_s times scene.npz["k_s_scale"] (maps/specular.exr
+            # has the product); 0 where k_s is per region only.
+            "k_s_scale_size": 0 if refl.k_s_scale is None else int(refl.k_s_scale.shape[0]),
         },
         "exposure": np.asarray(fit.exposure).round(5).tolist(),
         "diagnostics": fit.diagnostics,
@@ -248,5 +263,6 @@ def load_scene(directory: Path) -> tuple[Lighting, Reflectance, np.ndarray, dict
             f"knows {', '.join(_SPECULAR_DESCRIPTION)}"
         )
     reflectance = Reflectance(arrays["albedo"], arrays["k_s"], arrays["shininess"],
-                              arrays["displacement"], specular_model)  # fmt: skip
+                              arrays["displacement"], specular_model,
+                              arrays.get("k_s_scale"))  # fmt: skip
     return lighting, reflectance, np.asarray(arrays["exposure"]), record

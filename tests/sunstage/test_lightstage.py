@@ -240,6 +240,41 @@ def test_relight_renders_with_the_fits_lobe(fit_dir, tmp_path):
     assert np.abs(images[0] - images[1]).max() > 0.01
 
 
+def test_a_per_texel_k_s_scale_is_read_and_rendered(fit_dir, tmp_path):
+    """A fit's per-texel k_s scale (scene.npz) multiplies its regions' k_s in every render:
+    a scale of 0 renders as k_s 0, and half the map at 3 brightens only that half."""
+    import dataclasses
+    import shutil
+
+    from sunstage.render_fit import FitRenderer
+
+    fit = tmp_path / "fit"
+    shutil.copytree(fit_dir, fit)
+    arrays = dict(np.load(fit / "scene.npz"))
+    base = lightstage.load_fit(fit_dir)
+    camera, verts = base.cameras[0], base.verts[0]
+    sun = np.asarray(base.lighting.sun_direction)[None], np.asarray([[3.0, 3.0, 3.0]])
+
+    def render(reflectance):
+        renderer = FitRenderer(base.model, reflectance, base.regions)
+        return renderer.render(camera, verts, *sun, np.zeros((9, 3)))[0]
+
+    images = {}
+    for name, scale in (
+        ("zero", np.zeros((16, 16))),
+        ("half", np.r_[np.ones((8, 16)), np.full((8, 16), 3.0)]),
+    ):
+        np.savez(fit / "scene.npz", **arrays, k_s_scale=scale.astype(np.float32))
+        scene = lightstage.load_fit(fit)
+        np.testing.assert_array_equal(scene.reflectance.k_s_scale, scale)
+        images[name] = render(scene.reflectance)
+    matte = dataclasses.replace(base.reflectance, k_s=base.reflectance.k_s * 0)
+    np.testing.assert_allclose(images["zero"], render(matte), atol=1e-6)
+    plain = render(base.reflectance)
+    brighter = images["half"].sum(-1) > plain.sum(-1) + 1e-3
+    assert brighter.any() and np.all(images["half"] >= plain - 1e-5)
+
+
 def test_relight_options_change_the_image_as_asked(fit_dir, tmp_path):
     def render(*options, suffix=".exr"):
         out = tmp_path / f"r{len(list(tmp_path.iterdir()))}{suffix}"

@@ -26,7 +26,8 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
     table = {
         # (specular, exposure) -> held-out PSNR
         ("global", False): 25.0, ("region", False): 25.05,  # region wins by less than 0.1
-        ("global", True): 26.0, ("region", True): 26.5,
+        ("texel", False): 25.08,  # so does texel, over the pick so far (global)
+        ("global", True): 26.0, ("region", True): 26.5, ("texel", True): 26.6,
     }  # fmt: skip
     seen, shadow_sizes = [], set()
 
@@ -62,6 +63,29 @@ def test_a_richer_option_must_win_by_the_margin_and_choices_carry_forward(monkey
     model_selection.select_model(_fake_inputs(), np.zeros((1, 3), np.int32), other,
                                  record_path=tmp_path / "sel.json")  # fmt: skip
     assert seen
+
+
+@pytest.mark.parametrize(
+    ("scores", "expected"),
+    [
+        ((25.0, 25.5, 25.55), "region"),  # texel over region by less than the margin
+        ((25.0, 25.5, 25.7), "texel"),
+        ((25.0, 25.05, 25.2), "texel"),  # region under the margin; texel over global's
+        ((25.0, 24.0, 25.05), "global"),
+    ],
+)
+def test_each_richer_alternative_must_beat_the_pick_so_far(monkeypatch, scores, expected):
+    psnr = dict(zip(("global", "region", "texel"), scores, strict=True))
+
+    def fake_fit(inputs, faces, config, scores_only=False, traced_options=False):
+        return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": psnr[config.specular]})
+
+    monkeypatch.setattr(photometric, "photometric_fit", fake_fit)
+    config = PhotometricConfig(select=("specular",), holdout_every=3)
+    chosen, record = model_selection.select_model(_fake_inputs(), np.zeros((1, 3), np.int32),
+                                                  config)  # fmt: skip
+    assert chosen.specular == expected == record["chosen"]["specular"]
+    assert set(record["heldout_sample_psnr"]["specular"]) == {"global", "region", "texel"}
 
 
 def test_selection_needs_held_out_frames_and_known_options():

@@ -365,3 +365,46 @@ def test_the_finest_level_runs_on_while_the_displacement_still_lowers_the_cost(s
     assert fit.diagnostics["converged"] == (changes[-1] <= config.settled_rtol)
     with pytest.raises(ConfigError, match="settle_max_alternations"):
         PhotometricConfig(settle_max_alternations=-1)
+
+
+def test_per_texel_specular_recovers_a_k_s_that_varies_inside_a_region():
+    """One region whose k_s is 0.02 on the left half of the UV square and 0.08 on the right:
+    with the region's k_s at 0.05, the per-texel scale comes out 0.4 and 1.6 where many
+    samples saw the lobe, and 1 (the region's) on texels no sample reached."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(2)
+    count, size = 40000, 8
+    uv = rng.uniform(0.0, 1.0, (1, count, 2))
+    uv[..., 1] *= 0.75  # the top quarter of the map (v > 0.75) gets no sample
+    normal = np.tile([0.0, 0.0, 1.0], (1, count, 1))
+    light = np.asarray([0.0, 0.6, 0.8])
+    view = rng.normal([0.0, -0.6, 0.8], 0.15, (1, count, 3))  # around the mirror direction
+    view /= np.linalg.norm(view, axis=-1, keepdims=True)
+    zeros = np.zeros((1, count, 3))
+    samples = photometric.Samples(
+        color=zeros, uv=uv, normal=normal, dp_du=zeros, dp_dv=zeros, view=view, points=zeros,
+        region=np.zeros((1, count), np.int32), weight=np.ones((1, count)),
+    )  # fmt: skip
+    samples = jax.tree.map(
+        lambda a: jnp.asarray(a, jnp.int32 if a.dtype == np.int32 else jnp.float32), samples
+    )
+    lighting = photometric.Lighting(jnp.asarray(light, jnp.float32), jnp.full(3, 2.0),
+                                    jnp.zeros((9, 3)))  # fmt: skip
+    albedo_px = jnp.full((1, count, 3), 0.4)
+    true_k_s = jnp.where(samples.uv[..., 0] < 0.5, 0.02, 0.08)
+    shininess = jnp.full((1, count), 32.0)
+    visibility, exposure = jnp.ones((1, count)), jnp.ones(1)
+    color = photometric.render_samples(samples, samples.normal, albedo_px, lighting, true_k_s,
+                                       shininess, visibility, exposure)  # fmt: skip
+    samples = dataclasses.replace(samples, color=color)
+    scale = np.asarray(photometric.solve_specular_texels(
+        samples, samples.normal, albedo_px, lighting, jnp.full((1, count), 0.05), shininess,
+        visibility, exposure, samples.weight, size, 20.0,
+    ))  # fmt: skip
+    # Rows are top (v = 1) first: row 0 is unseen and row 1 half seen (texel centres at
+    # v = 0.94 and 0.81); columns 0-2 left, 5-7 right (the middle ones blend both halves
+    # through the bilinear splat).
+    np.testing.assert_allclose(scale[0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(scale[3:, :3], 0.4, atol=0.05)
+    np.testing.assert_allclose(scale[3:, 5:], 1.6, atol=0.05)

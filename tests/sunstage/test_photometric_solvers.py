@@ -17,7 +17,7 @@ BASE = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_ca
                            search_samples_per_frame=64, alternations=2, sun_steps=1,
                            displacement_steps=4)  # fmt: skip
 BECKMANN = dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=False)
-BLINN_PHONG = dict(specular_model="blinn_phong", sun_colour=True, specular="region", exposure=True)
+BLINN_PHONG = dict(specular_model="blinn_phong", sun_colour=True, specular="texel", exposure=True)
 
 
 def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
@@ -114,10 +114,7 @@ def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypat
         calls["n"] += 1
         reflectance, lighting, exposure, observed = real(*args, **kwargs)
         if calls["n"] in bad:
-            reflectance = photometric.Reflectance(
-                reflectance.albedo * np.nan, reflectance.k_s, reflectance.shininess,
-                reflectance.displacement,
-            )  # fmt: skip
+            reflectance = dataclasses.replace(reflectance, albedo=reflectance.albedo * np.nan)
         return reflectance, lighting, exposure, observed
 
     monkeypatch.setattr(photometric, "_linear_blocks", sometimes_nan)
@@ -169,9 +166,16 @@ def test_traced_options_fit_as_the_static_ones_and_share_compilations(sunny, mod
                           (fit.reflectance.k_s, static.reflectance.k_s),
                           (fit.exposure, static.exposure)]:  # fmt: skip
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-3, atol=1e-5)
+        if option["specular"] == "texel":
+            np.testing.assert_allclose(np.asarray(fit.reflectance.k_s_scale),
+                                       np.asarray(static.reflectance.k_s_scale), rtol=1e-3,
+                                       atol=1e-4)  # fmt: skip
         assert fit.diagnostics["train_sample_psnr"] == pytest.approx(
             static.diagnostics["train_sample_psnr"], abs=0.01
         )
     grey, coloured = (np.asarray(f.lighting.sun_rgb) for f in traced)
     assert np.ptp(grey) == 0 and np.ptp(coloured) > 0  # the sun colour option took effect
     assert np.ptp(np.asarray(traced[0].reflectance.k_s)) == 0  # one global k_s
+    # The global candidate's per-texel scale stays 1; the texel one's moved.
+    assert np.all(np.asarray(traced[0].reflectance.k_s_scale) == 1.0)
+    assert np.ptp(np.asarray(traced[1].reflectance.k_s_scale)) > 0
