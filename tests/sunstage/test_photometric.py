@@ -69,10 +69,10 @@ def test_an_overcast_capture_is_flagged(tmp_path_factory, model):
 def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     """Same inputs and seed give the same fit, whether or not it was stopped and resumed;
     the second level is past the sun's and has every sample, so it is also the change of
-    robust scale and of sample count."""
+    robust scale and of sample count. Per-texel specular: its map is kept too."""
     config = PhotometricConfig(
         **{**SMALL.__dict__, "alternations": 1, "sun_levels": 1, "sun_robust_scale": 0.5,
-           "coarse_samples_per_frame": 256}
+           "coarse_samples_per_frame": 256, "specular": "texel"}
     )  # fmt: skip
     inputs, _ = truth_inputs(model, sunny, config)
     faces = np.asarray(model.faces)
@@ -113,6 +113,9 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     np.testing.assert_allclose(
         np.asarray(resumed.reflectance.albedo), np.asarray(reference.reflectance.albedo), atol=1e-4
     )
+    scale = np.asarray(reference.reflectance.k_s_scale)
+    assert np.ptp(scale) > 0
+    np.testing.assert_allclose(np.asarray(resumed.reflectance.k_s_scale), scale, atol=1e-4)
     # A checkpoint of other inputs (another config) is ignored, not applied.
     other = PhotometricConfig(**{**config.__dict__, "seed": 1})
     assert (
