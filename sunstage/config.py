@@ -254,6 +254,9 @@ class PhotometricConfig:
     # a ridge on bands 1-2 (relative to the mean normal-equation diagonal) keeps the sky
     # from taking up the sun's low-frequency part (the paper's sky regularisers' role).
     sky_ridge: float = 1.0
+    # The sky's SH order: 2 (9 coefficients per channel) or 1 (4: a constant and a
+    # gradient, for a sky the capture cannot tell more of, e.g. overcast).
+    sky_order: Literal[1, 2] = 2
     shadows: Literal["soft", "hard", "off"] = "soft"
     shadow_resolution: int = 256
     shadow_sharpness: float = 10000.0  # 1/m, the soft comparison's k
@@ -279,7 +282,7 @@ class PhotometricConfig:
     # Model selection (sunstage.model_selection): these options are chosen, in this order,
     # by held-out PSNR on a reduced problem; a richer choice must win by select_margin_db.
     select: tuple[Literal["specular", "displacement", "exposure", "sun_colour",
-                          "specular_model"], ...] = ()  # fmt: skip
+                          "specular_model", "sky_order"], ...] = ()  # fmt: skip
     select_samples: int = 1024
     select_texture_size: int = 64
     select_alternations: int = 3
@@ -323,6 +326,8 @@ class PhotometricConfig:
             )
         if self.specular == "texel" and self.solver != "alternating":
             raise ConfigError('photometric.specular = "texel" needs solver = "alternating"')
+        if self.sky_order != 2 and self.solver != "alternating":
+            raise ConfigError('photometric.sky_order = 1 needs solver = "alternating"')
         if self.specular_texture_size not in (8, 16, 32, 64, 128, 256, 512):
             raise ConfigError("photometric.specular_texture_size must be a power of two, 8..512")
         if self.robust_scale <= 0 or self.sun_robust_scale <= 0 or self.albedo_smoothness < 0:

@@ -36,6 +36,7 @@ OPTIONS: dict[str, tuple] = {
     "exposure": (False, True),
     "sun_colour": (False, True),
     "specular_model": ("blinn_phong", "beckmann"),
+    "sky_order": (1, 2),
 }
 _SAME_SIZE = {"specular_model"}
 

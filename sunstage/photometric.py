@@ -96,6 +96,7 @@ class LinearSolve(eqx.Module):
     specular_model: str | Int[Array, ""]
     sun_colour: bool | Bool[Array, ""]
     sky_ridge: float
+    sky_order: int | Int[Array, ""]
     albedo_smoothness: float
     specular_prior_samples: float
     specular_texel_prior: float
@@ -105,10 +106,10 @@ class LinearSolve(eqx.Module):
         if traced:
             return cls(jnp.asarray(SPECULAR_NAMES.index(config.specular_model), jnp.int32),
                        jnp.asarray(config.sun_colour), config.sky_ridge,
-                       config.albedo_smoothness, config.specular_prior_samples,
-                       config.specular_texel_prior)  # fmt: skip
+                       jnp.asarray(config.sky_order, jnp.int32), config.albedo_smoothness,
+                       config.specular_prior_samples, config.specular_texel_prior)  # fmt: skip
         return cls(config.specular_model, config.sun_colour, config.sky_ridge,
-                   config.albedo_smoothness, config.specular_prior_samples,
+                   config.sky_order, config.albedo_smoothness, config.specular_prior_samples,
                    config.specular_texel_prior)  # fmt: skip
 
 
@@ -454,10 +455,14 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
 
     The sky's SH bands 1-2 get a ridge (``config.sky_ridge`` times the mean diagonal):
     a clamped cosine is mostly low-frequency, so without it the sky's bands take up part
-    of the sun, and the sun's colour against the sky's is lost.
+    of the sun, and the sun's colour against the sky's is lost. With ``config.sky_order``
+    1, band 2 is 0.
     """
     cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px, config.specular_model)
     band = jnp.asarray(_SH_BAND, normal.dtype)
+    # Order 1: band 2's columns are zero, so its coefficients solve to exactly 0 (ridge).
+    kept = jnp.asarray([1.0] * 4 + [0.0] * 5, normal.dtype)
+    band = band * jnp.where(jnp.asarray(config.sky_order) >= 2, jnp.ones_like(kept), kept)
     basis = (sh9_basis(normal) * band[None, None, :]).reshape(-1, 9)  # (P, 9)
     e = exposure[:, None]
     w = robust.reshape(-1, 1)
@@ -475,7 +480,9 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     gram, rhs = jnp.stack(grams), jnp.stack(rhss)  # (3, 10, 10), (3, 10)
     # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
     scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
-    ridge = jnp.diag(jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype))[None] * scale
+    ridge = jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype)
+    ridge = ridge.at[1:].add(1.0 - band / jnp.asarray(_SH_BAND, normal.dtype))  # held at 0
+    ridge = jnp.diag(ridge)[None] * scale
     return _branch(config.sun_colour, _coloured_sun, _grey_sun, gram, rhs, ridge)
 
 
@@ -503,7 +510,7 @@ def _grey_sun(gram, rhs, ridge):
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
                    n_regions: int, grid, per_region,
-                   specular_model="blinn_phong", prior_samples=0.0, scale_px=1.0):  # fmt: skip
+                   specular_model="blinn_phong", prior_samples=0.0):  # fmt: skip
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost.
 
@@ -511,9 +518,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     prior weighing as much as ``prior_samples`` samples of average lobe energy (a ridge:
     ``k = (num + w k_all) / (den + w)``), and its cost counts the prior too. A region with
     few samples then stays near the pooled value, and one with none takes it.
-    ``per_region``: a Python bool, or a traced one (model selection's candidates).
-    ``scale_px``: the per-texel ``k_s`` scale at the samples, which the regions' ``k_s``
-    multiplies (1: none)."""
+    ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
     cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
     sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
     diffuse = (
@@ -530,7 +535,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     for s in grid:
         _, lobe = _sun_terms(samples, normal, lighting.sun_direction,
                              jnp.full(normal.shape[:2], s), specular_model)  # fmt: skip
-        basis = exposure[:, None, None] * sun * (lobe * scale_px)[..., None]  # (N, M, 3)
+        basis = exposure[:, None, None] * sun * lobe[..., None]  # (N, M, 3)
         num = jax.ops.segment_sum(
             (robust[..., None] * basis * residual).sum(-1).reshape(-1), region.reshape(-1), groups
         )
@@ -880,13 +885,13 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
                                     exposure, robust, reflectance.albedo, config)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: r.albedo, reflectance, albedo)
     albedo_px, _, _ = _px(reflectance, samples)
-    scale_px = 1.0
-    if reflectance.k_s_scale is not None:
-        scale_px = _texel_scale(reflectance.k_s_scale, samples)
+    # The regions' k_s as if the scale were 1, and the scale relative to them: solved
+    # against the scaled model, the two trade off (their product is what the images see)
+    # and drifted apart over the alternations.
     k_s, shininess = solve_specular(samples, normal, albedo_px, lighting, visibility, exposure,
                                     robust, n_regions, shininess_grid, per_region,
-                                    config.specular_model, config.specular_prior_samples,
-                                    scale_px)  # fmt: skip
+                                    config.specular_model,
+                                    config.specular_prior_samples)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
     if reflectance.k_s_scale is not None:
         region_k_s = reflectance.k_s[samples.region]
@@ -1092,6 +1097,10 @@ def photometric_fit(
         # (sun_max_alternations): each step about halves when it converges slowly, and four
         # rounds left one nominal stability capture's sun 2.8 deg off, still moving 0.6 deg.
         rounds = max(config.alternations, config.sun_max_alternations if sun_free else 0)
+        # k_s per texel once the sun is fixed (or on the finest level, where a config frees
+        # the sun on every level): free with it, it took up highlights the sun should have
+        # moved (nominal stability seed 9: sun error 1.24 -> 2.52 deg).
+        level_texel = per_texel & (finest or not sun_free)
         # The finest level with displacement runs on while the cost still falls by more than
         # settled_rtol per round (settle_max_alternations): four rounds left two of four
         # nominal stability captures' displacement lowering the cost 2-2.5% a round.
@@ -1106,7 +1115,7 @@ def photometric_fit(
             reflectance, lighting, exposure, observed = timed(
                 "linear_blocks", _linear_blocks, level_samples, cut(normal), reflectance,
                 lighting, cut(visibility), exposure, robust, train, solve, n_regions,
-                config.shininess_grid, per_region, fit_exposure, per_texel,
+                config.shininess_grid, per_region, fit_exposure, level_texel,
             )  # fmt: skip
             # Displacement: a few Adam steps per alternation through the shading normals, so
             # that the sun direction is estimated on corrected normals (the coarse mesh's normals

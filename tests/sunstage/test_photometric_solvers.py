@@ -16,8 +16,10 @@ from tests.sunstage.photometric_cases import SMALL, compilations, truth_inputs
 BASE = dataclasses.replace(SMALL, samples_per_frame=512, texture_size=32, sun_candidates=48,
                            search_samples_per_frame=64, alternations=2, sun_steps=1,
                            displacement_steps=4)  # fmt: skip
-BECKMANN = dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=False)
-BLINN_PHONG = dict(specular_model="blinn_phong", sun_colour=True, specular="texel", exposure=True)
+BECKMANN = dict(specular_model="beckmann", sun_colour=False, specular="global", exposure=False,
+                sky_order=1)  # fmt: skip
+BLINN_PHONG = dict(specular_model="blinn_phong", sun_colour=True, specular="texel", exposure=True,
+                   sky_order=2)  # fmt: skip
 
 
 def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
@@ -176,6 +178,9 @@ def test_traced_options_fit_as_the_static_ones_and_share_compilations(sunny, mod
     grey, coloured = (np.asarray(f.lighting.sun_rgb) for f in traced)
     assert np.ptp(grey) == 0 and np.ptp(coloured) > 0  # the sun colour option took effect
     assert np.ptp(np.asarray(traced[0].reflectance.k_s)) == 0  # one global k_s
+    # The first-order sky has no band 2; the second-order one has.
+    assert np.all(np.asarray(traced[0].lighting.sky_sh)[4:] == 0)
+    assert np.abs(np.asarray(traced[1].lighting.sky_sh)[4:]).max() > 0
     # The global candidate's per-texel scale stays 1; the texel one's moved.
     assert np.all(np.asarray(traced[0].reflectance.k_s_scale) == 1.0)
     assert np.ptp(np.asarray(traced[1].reflectance.k_s_scale)) > 0
