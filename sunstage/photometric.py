@@ -459,10 +459,10 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     1, band 2 is 0.
     """
     cos_l, lobe = _sun_terms(samples, normal, light_dir, shininess_px, config.specular_model)
-    band = jnp.asarray(_SH_BAND, normal.dtype)
     # Order 1: band 2's columns are zero, so its coefficients solve to exactly 0 (ridge).
-    kept = jnp.asarray([1.0] * 4 + [0.0] * 5, normal.dtype)
-    band = band * jnp.where(jnp.asarray(config.sky_order) >= 2, jnp.ones_like(kept), kept)
+    order_one = jnp.asarray([1.0] * 4 + [0.0] * 5, normal.dtype)
+    kept = jnp.where(jnp.asarray(config.sky_order) >= 2, jnp.ones_like(order_one), order_one)
+    band = jnp.asarray(_SH_BAND, normal.dtype) * kept
     basis = (sh9_basis(normal) * band[None, None, :]).reshape(-1, 9)  # (P, 9)
     e = exposure[:, None]
     w = robust.reshape(-1, 1)
@@ -481,7 +481,7 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
     # A faint ridge on the sky keeps the SH solve well posed where few normals see a band.
     scale = jnp.trace(gram, axis1=1, axis2=2)[:, None, None] / 10
     ridge = jnp.asarray([0.0, 1e-4] + [config.sky_ridge] * 8, normal.dtype)
-    ridge = ridge.at[1:].add(1.0 - band / jnp.asarray(_SH_BAND, normal.dtype))  # held at 0
+    ridge = ridge.at[1:].add(1.0 - kept)  # a dropped band is held at 0
     ridge = jnp.diag(ridge)[None] * scale
     return _branch(config.sun_colour, _coloured_sun, _grey_sun, gram, rhs, ridge)
 
@@ -507,6 +507,17 @@ def _grey_sun(gram, rhs, ridge):
     return jnp.full(3, x[0]), x[1:].reshape(3, 9).T
 
 
+def _specular_target(samples, normal, albedo_px, lighting, visibility, exposure):
+    """Return ``(sun (N, M, 3), residual (N, M, 3))``: the shadowed sun irradiance and the
+    colour less the diffuse, which the specular solves fit."""
+    cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
+    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
+    diffuse = (
+        albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
+    )
+    return sun, samples.color - exposure[:, None, None] * diffuse
+
+
 @eqx.filter_jit
 def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, robust,
                    n_regions: int, grid, per_region,
@@ -519,12 +530,7 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     ``k = (num + w k_all) / (den + w)``), and its cost counts the prior too. A region with
     few samples then stays near the pooled value, and one with none takes it.
     ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
-    cos_l, _ = _sun_terms(samples, normal, lighting.sun_direction, jnp.ones(normal.shape[:2]))
-    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
-    diffuse = (
-        albedo_px / math.pi * (sun * cos_l[..., None] + sh9_irradiance(lighting.sky_sh, normal))
-    )
-    residual = samples.color - exposure[:, None, None] * diffuse
+    sun, residual = _specular_target(samples, normal, albedo_px, lighting, visibility, exposure)
     # One group per region either way (so that a traced per_region needs no second
     # program); "global" puts every sample in the first, and the others stay empty.
     region = jnp.where(per_region, samples.region, 0)
@@ -567,12 +573,8 @@ def solve_specular_texels(samples, normal, albedo_px, lighting, k_s_px, shinines
     ``e`` the mean ``b^2`` over all samples and ``p = prior_samples``: a texel few highlights
     fell on keeps its region's ``k_s`` (``c = 1``), and one none fell on takes it exactly.
     """
-    cos_l, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px,
-                             specular_model)  # fmt: skip
-    sun = visibility[..., None] * lighting.sun_rgb[None, None, :]
-    diffuse = albedo_px / math.pi * (sun * cos_l[..., None]
-                                     + sh9_irradiance(lighting.sky_sh, normal))  # fmt: skip
-    residual = samples.color - exposure[:, None, None] * diffuse
+    _, lobe = _sun_terms(samples, normal, lighting.sun_direction, shininess_px, specular_model)
+    sun, residual = _specular_target(samples, normal, albedo_px, lighting, visibility, exposure)
     basis = exposure[:, None, None] * sun * (k_s_px * lobe)[..., None]  # (N, M, 3)
     num = _splat(samples.uv, jnp.sum(basis * residual, -1, keepdims=True), robust, size)[..., 0]
     den = _splat(samples.uv, jnp.sum(basis * basis, -1, keepdims=True), robust, size)[..., 0]
@@ -894,13 +896,16 @@ def _linear_blocks(samples, normal, reflectance, lighting, visibility, exposure,
                                     config.specular_prior_samples)  # fmt: skip
     reflectance = eqx.tree_at(lambda r: (r.k_s, r.shininess), reflectance, (k_s, shininess))
     if reflectance.k_s_scale is not None:
-        region_k_s = reflectance.k_s[samples.region]
-        texels = solve_specular_texels(
-            samples, normal, albedo_px, lighting, region_k_s, reflectance.shininess[samples.region],
-            visibility, exposure, robust, reflectance.k_s_scale.shape[0],
-            config.specular_texel_prior, config.specular_model,
-        )  # fmt: skip
-        scale = jnp.where(per_texel, texels, jnp.ones_like(texels))
+
+        def texels(_):
+            return solve_specular_texels(
+                samples, normal, albedo_px, lighting, reflectance.k_s[samples.region],
+                reflectance.shininess[samples.region], visibility, exposure, robust,
+                reflectance.k_s_scale.shape[0], config.specular_texel_prior,
+                config.specular_model,
+            )  # fmt: skip
+
+        scale = _branch(per_texel, texels, jnp.ones_like, reflectance.k_s_scale)
         reflectance = eqx.tree_at(lambda r: r.k_s_scale, reflectance, scale)
 
     def solved(exposure):
