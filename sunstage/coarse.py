@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from renderer.antialias import antialias, blend_pixel_edges, pixel_edges
 from renderer.camera import PinholeCamera, rigid_inverse
@@ -102,6 +102,11 @@ class MaskObservations(eqx.Module):
         neighbors: ``(F, 3)`` the head mesh's triangle adjacency (for antialiasing).
         bases: ``(V, 3, E + K)`` the model's expression then identity bases, vertex-major,
             so the outline Jacobian gathers contiguous rows.
+        skin_distance: ``(N, h, w)`` signed distance in pixels to the mask's skin border:
+            positive on skin (255), negative elsewhere.
+        has_border: ``(N,)`` 1 where the frame's mask has skin and something else, else 0.
+        hairline: ``(K,)`` the model vertices on the border of skin and scalp, which the
+            silhouette alone leaves free (scalp and forehead both cover the head).
     """
 
     target: Float[Array, "N h w"]
@@ -109,6 +114,9 @@ class MaskObservations(eqx.Module):
     cameras: PinholeCamera
     neighbors: Array
     bases: Float[Array, "V 3 B"]
+    skin_distance: Float[Array, "N h w"]
+    has_border: Float[Array, " N"]
+    hairline: Int[Array, " K"]
 
 
 def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> MaskObservations:
@@ -119,11 +127,13 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
     """
     width = int(resolution)
     height = max(1, round(cameras.height * width / cameras.width))
-    targets, weights = [], []
+    targets, weights, distances, borders = [], [], [], []
     for mask in masks:
         if mask is None:
             targets.append(np.zeros((height, width), np.float32))
             weights.append(np.zeros((height, width), np.float32))
+            distances.append(np.zeros((height, width), np.float32))
+            borders.append(0.0)
             continue
         mask = np.asarray(mask)
         if mask.shape != (cameras.height, cameras.width):
@@ -135,6 +145,10 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
         # 128 ignored, anything else background.
         skin = (mask == MASK_SKIN).astype(np.float32)
         known = (mask != MASK_IGNORE).astype(np.float32)
+        on_skin = mask == MASK_SKIN
+        borders.append(float(on_skin.any() and not on_skin.all()))
+        distances.append(_skin_distance(on_skin, (width, height)) if borders[-1] else
+                         np.zeros((height, width), np.float32))  # fmt: skip
         skin = cv2.resize(skin, (width, height), interpolation=cv2.INTER_AREA)
         known = cv2.resize(known, (width, height), interpolation=cv2.INTER_AREA)
         targets.append(np.where(known > 0, skin / np.maximum(known, 1e-6), 0.0))
@@ -158,7 +172,36 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
                 axis=-1,
             )
         ),
+        skin_distance=jnp.asarray(np.stack(distances), jnp.float32),
+        has_border=jnp.asarray(borders, jnp.float32),
+        hairline=jnp.asarray(hairline_vertices(model), jnp.int32),
     )
+
+
+def _skin_distance(skin: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Return the signed distance ``(h, w)`` to the border of ``skin`` (``(H, W)`` bool),
+    in pixels of ``size = (w, h)``: positive on skin, negative off it."""
+    inside = cv2.distanceTransform(skin.astype(np.uint8), cv2.DIST_L2, 5)
+    outside = cv2.distanceTransform((~skin).astype(np.uint8), cv2.DIST_L2, 5)
+    # Each side's distance is to the nearest pixel centre across the border, which lies
+    # half a pixel past it.
+    signed = np.where(skin, inside - 0.5, 0.5 - outside).astype(np.float32)
+    scale = size[0] / skin.shape[1]
+    return cv2.resize(signed, size, interpolation=cv2.INTER_AREA) * scale
+
+
+def hairline_vertices(model) -> np.ndarray:
+    """Return the indices of the model vertices shared by a skin and a scalp triangle."""
+    if "scalp" not in model.region_names:
+        return np.zeros(0, np.int32)
+    faces = np.asarray(model.faces)
+    scalp = np.asarray(model.region("scalp"))
+    skin = triangle_mask_values(model) == MASK_SKIN
+    on_scalp = np.zeros(int(faces.max()) + 1, bool)
+    on_skin = on_scalp.copy()
+    on_scalp[faces[scalp].ravel()] = True
+    on_skin[faces[skin].ravel()] = True
+    return np.flatnonzero(on_scalp & on_skin).astype(np.int32)
 
 
 class CoarseFit(eqx.Module):
@@ -436,6 +479,66 @@ def _coverage(frame_flat, face_flat, camera, neighbors, model, max_tiles: int):
     return pos_h, fragments, hard, antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
 
 
+def _sample_bilinear(image: Float[Array, "h w"], uv: Float[Array, "K 2"]) -> Float[Array, " K"]:
+    """Return ``image`` at pixel positions ``uv`` (centres at half-integers), clamped to
+    its border; differentiable in ``uv``."""
+    height, width = image.shape
+    x = jnp.clip(uv[:, 0] - 0.5, 0.0, width - 1.0)
+    y = jnp.clip(uv[:, 1] - 0.5, 0.0, height - 1.0)
+    x0 = jnp.minimum(jnp.floor(x), width - 2.0)
+    y0 = jnp.minimum(jnp.floor(y), height - 2.0)
+    fx, fy = x - x0, y - y0
+    c0, r0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    top = image[r0, c0] * (1 - fx) + image[r0, c0 + 1] * fx
+    bottom = image[r0 + 1, c0] * (1 - fx) + image[r0 + 1, c0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _hairline_residuals(uv, depth, fragments, skin_distance, has_border, config: CoarseConfig):
+    """Return ``(K,)``: each hairline vertex's signed distance (pixels, bounded by
+    ``coarse.hairline_scale_px``) to the mask's skin border, times the square root of
+    ``coarse.hairline_weight``; 0 for vertices off the image or hidden behind the head.
+
+    ``uv`` ``(K, 2)`` and ``depth`` ``(K,)`` are the vertices' pixel positions and camera
+    depths; ``fragments`` the frame's render at the mask resolution."""
+    height, width = skin_distance.shape
+    col = jnp.clip(jnp.floor(uv[:, 0]).astype(jnp.int32), 0, width - 1)
+    row = jnp.clip(jnp.floor(uv[:, 1]).astype(jnp.int32), 0, height - 1)
+    on_image = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    # Visible: the surface drawn at the vertex's pixel is no nearer than the vertex by more
+    # than a tolerance (a vertex over the far side of the head is 10 cm behind it).
+    drawn = fragments.triangle_id[row, col] >= 0
+    visible = on_image & drawn & (depth > 0)
+    visible &= depth <= fragments.depth[row, col] + config.hairline_depth_tolerance_m
+    distance = _sample_bilinear(skin_distance, uv)
+    bounded = distance / jnp.sqrt(1.0 + (distance / config.hairline_scale_px) ** 2)
+    scale = jnp.sqrt(config.hairline_weight * has_border)
+    return jnp.where(jax.lax.stop_gradient(visible), scale * bounded, 0.0)
+
+
+def _hairline_terms(pos_h, fragments, skin_distance, has_border, hairline, bases, model,
+                    frame_flat, face_flat, camera, config: CoarseConfig):  # fmt: skip
+    """Return the hairline term's ``(cost, (A, B, C, g_x, g_s))`` for one frame."""
+    points = jax.lax.stop_gradient(pos_h[hairline])
+    depth = points[:, 2]
+    uv = points[:, :2] / depth[:, None]
+
+    def residual(uv):
+        return _hairline_residuals(uv, depth, fragments, skin_distance, has_border, config)
+
+    r = residual(uv)
+    # Each residual depends on its own vertex's (u, v): two directional derivatives give
+    # every vertex's gradient at once.
+    d_u = jax.jvp(residual, (uv,), (jnp.zeros_like(uv).at[:, 0].set(1.0),))[1]
+    d_v = jax.jvp(residual, (uv,), (jnp.zeros_like(uv).at[:, 1].set(1.0),))[1]
+    d_pos = _vertex_jacobian(model, bases, hairline, frame_flat, face_flat, camera)
+    d_uv = (d_pos[:, :2] - uv[..., None] * d_pos[:, 2:3]) / depth[:, None, None]
+    jac = d_u[:, None] * d_uv[:, 0] + d_v[:, None] * d_uv[:, 1]  # (K, P + S)
+    jac_x, jac_s = jac[:, : frame_flat.shape[0]], jac[:, frame_flat.shape[0] :]
+    blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
+    return jnp.sum(r * r), blocks
+
+
 def _vertex_jacobian(model, bases, ids, frame_flat, face_flat, camera):
     """Return ``(E, 3, P + S)``: the derivative of the projected positions ``pos_h`` of the
     model vertices ``ids`` with respect to one frame's flat parameters ``[rotation,
@@ -481,8 +584,8 @@ def _vertex_jacobian(model, bases, ids, frame_flat, face_flat, camera):
     return jnp.concatenate([d_pos_h, d_focal[..., None]], axis=-1)
 
 
-def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases, model,
-                config, max_tiles: int, outline_budget: int):  # fmt: skip
+def _mask_terms(frame_flat, face_flat, camera, target, weight, skin_distance, has_border,
+                masks, model, config, max_tiles: int, outline_budget: int):  # fmt: skip
     """Return one frame's silhouette cost and its normal-equation blocks.
 
     The residual is ``sqrt(mask_weight * weight) * (coverage - target)`` per pixel, with the
@@ -491,9 +594,10 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases,
     outline, not the image or the mesh.
     Returns ``(cost, overflow, (A, B, C, g_x, g_s))``, where
     ``overflow`` is ``[tile budget exceeded, outline (or its edges' distinct endpoints)
-    over outline_budget]``.
+    over outline_budget]``. The hairline term (:func:`_hairline_terms`) is added in.
     """
     faces = jnp.asarray(model.faces, jnp.int32)
+    neighbors, bases = masks.neighbors, masks.bases
     pos_h, fragments, hard, coverage = _coverage(
         frame_flat, face_flat, camera, neighbors, model, max_tiles
     )
@@ -543,6 +647,13 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, neighbors, bases,
     jac_x, jac_s = jac[:, : frame_flat.shape[0]], jac[:, frame_flat.shape[0] :]
     r = jnp.where(valid, residual.reshape(-1)[pixels], 0.0)
     blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
+    if config.hairline_weight > 0 and masks.hairline.shape[0] > 0:
+        hair_cost, hair_blocks = _hairline_terms(
+            pos_h, fragments, skin_distance, has_border, masks.hairline, bases, model,
+            frame_flat, face_flat, camera, config,
+        )  # fmt: skip
+        cost = cost + hair_cost
+        blocks = tuple(a + b for a, b in zip(blocks, hair_blocks, strict=True))
     return cost, overflow, blocks
 
 
@@ -611,13 +722,21 @@ def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks
         return cost
 
     def frame_mask_cost(item):
-        frame, camera, target, weight = item
-        _, _, _, coverage = _coverage(frame, face_flat, camera, masks.neighbors, model, max_tiles)
-        return jnp.sum(config.mask_weight * weight * (coverage - target) ** 2)
+        frame, camera, target, weight, skin_distance, has_border = item
+        pos_h, fragments, _, coverage = _coverage(frame, face_flat, camera, masks.neighbors,
+                                                  model, max_tiles)  # fmt: skip
+        cost = jnp.sum(config.mask_weight * weight * (coverage - target) ** 2)
+        if config.hairline_weight > 0 and masks.hairline.shape[0] > 0:
+            points = pos_h[masks.hairline]
+            uv = points[:, :2] / points[:, 2:]
+            r = _hairline_residuals(uv, jax.lax.stop_gradient(points[:, 2]), fragments,
+                                    skin_distance, has_border, config)  # fmt: skip
+            cost = cost + jnp.sum(r * r)
+        return cost
 
-    return cost + jnp.sum(
-        jax.lax.map(frame_mask_cost, (frames_flat, masks.cameras, masks.target, masks.weight))
-    )
+    items = (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance,
+             masks.has_border)  # fmt: skip
+    return cost + jnp.sum(jax.lax.map(frame_mask_cost, items))
 
 
 _adam_value_and_grad = eqx.filter_jit(
@@ -711,11 +830,10 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
     if masks is not None:
         mask_cost, mask_overflow, (ma, mb, mc, mgx, mgs) = jax.lax.map(
             lambda item: _mask_terms(
-                item[0], face_flat, item[1], item[2], item[3], masks.neighbors, masks.bases,
-                model, config,
-                max_tiles, outline_budget,
+                *item[:1], face_flat, *item[1:], masks, model, config, max_tiles, outline_budget
             ),
-            (frames_flat, masks.cameras, masks.target, masks.weight),
+            (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance,
+             masks.has_border),
         )  # fmt: skip
         a, b, c = a + ma, b + mb, c + jnp.sum(mc, axis=0)
         g_x, g_s = g_x + mgx, g_s + jnp.sum(mgs, axis=0)

@@ -108,6 +108,15 @@ class CoarseConfig:
     # skin, 0 on background, ignored elsewhere), rendered at mask_resolution pixels across.
     # The weight is per pixel of that resolution, in landmark-noise units; 0 turns it off.
     mask_weight: float = 1.0
+    # The hairline: scalp and forehead both cover the head, so the silhouette leaves the
+    # border between them free, and landmarks do not reach it. The model's skin-scalp
+    # border vertices are pulled onto the mask's skin border (signed distance in pixels at
+    # the silhouette pass's resolution, bounded by hairline_scale_px), each with this
+    # weight; 0 turns it off. Vertices more than hairline_depth_tolerance_m behind the
+    # surface drawn at their pixel are hidden and left out.
+    hairline_weight: float = 0.0
+    hairline_scale_px: float = 4.0
+    hairline_depth_tolerance_m: float = 0.01
     mask_resolution: int = 112
     mask_max_pixels: int = 1024  # outline pixels (and their vertices) per frame in the Jacobian
     # The silhouette passes (after the landmark pass) run coarse to fine: mask_levels
@@ -135,6 +144,10 @@ class CoarseConfig:
             raise ConfigError("coarse.jawline_weight must be >= 0 and inner_weight > 0")
         if not 0.0 <= self.poor_geometry_iou <= 1.0:
             raise ConfigError("coarse.poor_geometry_iou must be between 0 and 1")
+        if self.hairline_weight < 0 or self.hairline_scale_px <= 0:
+            raise ConfigError("coarse.hairline_weight must be >= 0 and hairline_scale_px > 0")
+        if self.hairline_depth_tolerance_m <= 0:
+            raise ConfigError("coarse.hairline_depth_tolerance_m must be positive")
         if self.mask_weight < 0 or self.mask_resolution < 16 or self.mask_max_pixels < 64:
             raise ConfigError(
                 "coarse.mask_weight must be >= 0, mask_resolution >= 16, mask_max_pixels >= 64"
@@ -277,12 +290,20 @@ class PhotometricConfig:
     displacement_learning_rate: float = 2e-5
     displacement_smoothness: float = 1e3
     displacement_magnitude: float = 1e2
+    # The displacement map's side: texture_size ("full"), half or a quarter of it (at least
+    # 16), for a capture whose samples support no finer relief; a model-selection option.
+    # The smoothness term is scaled so that it weighs the same curvature at every size.
+    # Not in the default's select list: on nominal stability seeds 9 and 0 the held-out
+    # frames scored full 26.291 / 25.818, half 26.273 / 25.797, quarter 26.205 / 25.629 dB,
+    # so the margin kept quarter and half, which relit 25.79 -> 25.64 and 27.76 -> 27.63 dB.
+    displacement_resolution: Literal["quarter", "half", "full"] = "full"
     # Frames held out (every k-th) to score the fit; 0 uses every frame for fitting.
     holdout_every: int = 10
     # Model selection (sunstage.model_selection): these options are chosen, in this order,
     # by held-out PSNR on a reduced problem; a richer choice must win by select_margin_db.
     select: tuple[Literal["specular", "displacement", "exposure", "sun_colour",
-                          "specular_model", "sky_order"], ...] = ()  # fmt: skip
+                          "specular_model", "sky_order", "displacement_resolution"],
+                  ...] = ()  # fmt: skip
     select_samples: int = 1024
     select_texture_size: int = 64
     select_alternations: int = 3
@@ -328,6 +349,10 @@ class PhotometricConfig:
             raise ConfigError('photometric.specular = "texel" needs solver = "alternating"')
         if self.sky_order != 2 and self.solver != "alternating":
             raise ConfigError('photometric.sky_order = 1 needs solver = "alternating"')
+        if self.displacement_resolution != "full" and self.solver != "alternating":
+            raise ConfigError(
+                'photometric.displacement_resolution other than "full" needs solver = "alternating"'
+            )
         if self.specular_texture_size not in (8, 16, 32, 64, 128, 256, 512):
             raise ConfigError("photometric.specular_texture_size must be a power of two, 8..512")
         if self.robust_scale <= 0 or self.sun_robust_scale <= 0 or self.albedo_smoothness < 0:

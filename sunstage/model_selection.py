@@ -37,8 +37,11 @@ OPTIONS: dict[str, tuple] = {
     "sun_colour": (False, True),
     "specular_model": ("blinn_phong", "beckmann"),
     "sky_order": (1, 2),
+    "displacement_resolution": ("quarter", "half", "full"),
 }
 _SAME_SIZE = {"specular_model"}
+# Options that only mean something when another is on.
+_NEEDS = {"displacement_resolution": "displacement"}
 
 
 def selection_frames(train: np.ndarray, limit: int) -> np.ndarray:
@@ -122,6 +125,12 @@ def select_model(inputs, faces, config: PhotometricConfig, *, progress=None,
     chosen: dict = {}
     current = reduced
     for done, name in enumerate(config.select, 1):
+        if name in _NEEDS and not getattr(current, _NEEDS[name]):
+            # Moot without what it refines (no displacement map, no resolution to choose):
+            # the config's value stands and no candidate is fitted.
+            chosen[name] = getattr(current, name)
+            scores[name] = {"skipped": f"{_NEEDS[name]} = false"}
+            continue
         results = {}
         for value in OPTIONS[name]:
             results[value] = score(dataclasses.replace(current, **{name: value}))

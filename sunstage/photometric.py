@@ -836,6 +836,21 @@ def _displacement_steps(displacement, opt_state, samples, albedo_px, lighting, k
     return displacement, opt_state, values
 
 
+_DISPLACEMENT_DIVISOR = {"full": 1, "half": 2, "quarter": 4}
+
+
+def displacement_size(texture_size: int, resolution: str) -> int:
+    """Return the displacement map's side for ``photometric.displacement_resolution``."""
+    return max(16, texture_size // _DISPLACEMENT_DIVISOR[resolution])
+
+
+def displacement_smoothness(config: PhotometricConfig, size: int, texture_size: int) -> float:
+    """Return the smoothness weight for a ``size``² map: the Laplacian of a map ``k`` times
+    coarser is ``k²`` times larger for the same surface, so the weight is divided by ``k⁴``
+    and the term weighs the same curvature at every resolution."""
+    return config.displacement_smoothness * (size / texture_size) ** 4
+
+
 # ---------------------------------------------------------------------------------------
 # The fit
 
@@ -1005,12 +1020,13 @@ def photometric_fit(
 
     # 2. Alternations.
     tick = time.perf_counter()
+    d_size = displacement_size(size, config.displacement_resolution)
     shadows = _Shadows(inputs.verts, faces, samples.points, config)
     reflectance = Reflectance(
         albedo=albedo0,
         k_s=jnp.zeros(n_regions),
         shininess=jnp.full(n_regions, 16.0),
-        displacement=jnp.zeros((size, size)),
+        displacement=jnp.zeros((d_size, d_size)),
         specular_model=lobe_name,
         k_s_scale=jnp.ones((k_s_size, k_s_size)) if texel_map else None,
     )
@@ -1130,7 +1146,7 @@ def photometric_fit(
                 d, opt_state, _ = timed(
                     "displacement", _displacement_steps, reflectance.displacement, opt_state,
                     samples, albedo_px, lighting, k_s_px, s_px, visibility, exposure, robust,
-                    config.displacement_smoothness, config.displacement_magnitude,
+                    displacement_smoothness(config, d_size, size), config.displacement_magnitude,
                     config.displacement_learning_rate, steps_each, lobe,
                 )  # fmt: skip
                 reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)

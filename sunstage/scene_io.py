@@ -136,7 +136,8 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
     refl = fit.reflectance
     albedo = np.asarray(refl.albedo, np.float32)
     size = albedo.shape[0]
-    displacement = np.asarray(refl.displacement, np.float32)  # same size as the albedo
+    # photometric.displacement_resolution: the albedo's size, or a half or quarter of it.
+    displacement = np.asarray(refl.displacement, np.float32)
     k_s = np.asarray(refl.k_s)
     shininess = np.asarray(refl.shininess)
     specular, shine = region_maps(model, size, fit.regions, k_s, shininess)
@@ -218,6 +219,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
             "k_s": k_s.round(6).tolist(),
             "shininess": shininess.round(3).tolist(),
             "texture_size": size,
+            "displacement_size": int(displacement.shape[0]),
             # k_s per texel: the region's k_s times scene.npz["k_s_scale"] (maps/specular.exr
             # has the product); 0 where k_s is per region only.
             "k_s_scale_size": 0 if refl.k_s_scale is None else int(refl.k_s_scale.shape[0]),

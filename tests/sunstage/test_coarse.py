@@ -1,5 +1,7 @@
 """Coarse fit on synthetic landmarks: PnP initialisation and the block LM solve."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -330,8 +332,9 @@ def test_silhouette_normal_equations_match_forward_mode_through_all_vertices(mod
             camera,
             target,
             weight,
-            observed.neighbors,
-            observed.bases,
+            observed.skin_distance[0],
+            observed.has_border[0],
+            observed,
             model,
             config,
             tiles,
@@ -403,3 +406,94 @@ def test_the_landmark_noise_is_measured_from_the_landmark_pass(model):
     assert with_landmark_noise(config, 1.0) is config
     noisy = with_landmark_noise(config, 6.0)
     assert noisy.landmark_sigma_px == 6.0 and noisy.robust_threshold_px == pytest.approx(16.0)
+
+
+def test_the_skin_distance_is_signed_and_zero_on_the_border():
+    from sunstage.coarse import _skin_distance
+
+    yy, xx = np.mgrid[:128, :128]
+    disc = (xx + 0.5 - 64) ** 2 + (yy + 0.5 - 64) ** 2 < 30.0**2
+    field = _skin_distance(disc, (64, 64))  # at half the resolution: pixels of that size
+    radius = np.hypot(*(np.mgrid[:64, :64] + 0.5 - 32))
+    # The true signed distance at 64 px is 15 - r; the distance transform is within a pixel.
+    np.testing.assert_allclose(field, 15.0 - radius, atol=1.0)
+    assert field[32, 32] > 13 and field[0, 0] < -20
+
+
+def _hairline_case(model):
+    """Two frames of an off-mean face with exact masks, and their MaskObservations."""
+    from sunstage.coarse import mask_observations
+
+    rng = np.random.default_rng(11)
+    truth, cameras = _rig(model, 2, rng)
+    identity = jnp.asarray(np.clip(rng.normal(0, 1.2, model.n_identity), -2.5, 2.5), jnp.float32)
+    truth = CoarseParams(FaceParams(identity, jnp.asarray(0.0)), truth.frames)
+    masks = _render_masks(model, truth, cameras)
+    return truth, cameras, masks, mask_observations(model, masks, cameras, 112)
+
+
+def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model):
+    """The hairline blocks (the residuals' uv derivative chained with the vertex Jacobian)
+    against jacfwd of the residuals through the posed vertices, visibility held."""
+    from sunstage.coarse import (
+        _coverage,
+        _flat_frames,
+        _flat_shared,
+        _hairline_residuals,
+        _hairline_terms,
+        _posed_vertices,
+        _tile_budget,
+        _unflat_camera,
+        _unflat_face,
+    )
+
+    truth, _, _, observed = _hairline_case(model)
+    rng = np.random.default_rng(12)
+    # Off the truth: the identity toward the mean, so that the hairline sits off its border.
+    face = FaceParams(truth.face.identity * 0.5, truth.face.log_scale)
+    frames = _flat_frames(truth.frames) + jnp.asarray(rng.normal(0, 0.01, (2, 58)), jnp.float32)
+    shared = _flat_shared(face, truth.camera)
+    camera = jax.tree.map(lambda leaf: leaf[0], observed.cameras)
+    config = CoarseConfig(hairline_weight=2.0)
+    tiles = _tile_budget(model, frames, shared, observed.cameras)
+    distance, border = observed.skin_distance[0], observed.has_border[0]
+    pos_h, fragments, _, _ = _coverage(frames[0], shared, camera, observed.neighbors, model, tiles)
+    cost, (a, b, c, g_x, g_s) = _hairline_terms(
+        pos_h, fragments, distance, border, observed.hairline, observed.bases, model, frames[0],
+        shared, camera, config,
+    )  # fmt: skip
+    depth = pos_h[observed.hairline, 2]
+
+    def residual(x, s):
+        posed = _posed_vertices(model, _unflat_face(s), x)
+        points = with_focal(camera, _unflat_camera(s)).project(posed)[0][observed.hairline]
+        uv = points[:, :2] / points[:, 2:]
+        return _hairline_residuals(uv, depth, fragments, distance, border, config)
+
+    r = residual(frames[0], shared)
+    jac_x, jac_s = jax.jacfwd(residual, argnums=(0, 1))(frames[0], shared)
+    expected = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
+    visible = int(jnp.sum(r != 0))
+    assert 10 < visible < observed.hairline.shape[0]  # the far side's vertices are hidden
+    np.testing.assert_allclose(float(cost), float(jnp.sum(r * r)), rtol=1e-5)
+    assert float(jnp.abs(g_s).max()) > 0.1  # the identity does move the hairline
+    for got, want in zip((a, b, c, g_x, g_s), expected, strict=True):
+        np.testing.assert_allclose(
+            np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3 * float(jnp.abs(want).max())
+        )
+
+
+def test_the_hairline_term_puts_the_skin_scalp_border_on_the_masks(model):
+    """Silhouettes cannot place the border between forehead and scalp (both cover the
+    head): the hairline term does, and the fitted skin matches the masks better."""
+    observations, masks = _off_mean_face(model)
+    base = CoarseConfig(mask_levels=1, mask_steps=12)
+    without = coarse_fit(model, observations, base, masks=masks)
+    with_hairline = coarse_fit(model, observations, dataclasses.replace(base, hairline_weight=1.0),
+                               masks=masks)  # fmt: skip
+    iou_without = float(np.nanmean(np.asarray(without.mask_iou)))
+    iou_with = float(np.nanmean(np.asarray(with_hairline.mask_iou)))
+    assert iou_with > iou_without + 0.005, (iou_without, iou_with)
+    assert np.nanmax(np.asarray(with_hairline.landmark_rmse_px)) < 3.0
+    with pytest.raises(ConfigError, match="hairline_weight"):
+        CoarseConfig(hairline_weight=-1.0)

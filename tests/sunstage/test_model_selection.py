@@ -158,3 +158,33 @@ def test_the_reduced_problem_keeps_every_held_out_frame_and_spreads_the_training
     config = PhotometricConfig(select=("exposure",), holdout_every=3, select_frames=8)
     _, record = model_selection.select_model(_fake_inputs(), np.zeros((1, 3), np.int32), config)
     assert shapes == {(8, 8, 4)} and record["reduced"]["frames"] == 8
+
+
+def test_the_displacement_resolution_is_chosen_only_with_a_displacement(monkeypatch):
+    table = {(False, "full"): 25.0, (True, "quarter"): 25.6, (True, "half"): 25.8,
+             (True, "full"): 25.85}  # fmt: skip
+    seen = []
+
+    def fake_fit(inputs, faces, config, scores_only=False, traced_options=False):
+        seen.append((config.displacement, config.displacement_resolution))
+        key = (config.displacement, config.displacement_resolution if config.displacement
+               else "full")  # fmt: skip
+        return types.SimpleNamespace(diagnostics={"heldout_sample_psnr": table[key]})
+
+    monkeypatch.setattr(photometric, "photometric_fit", fake_fit)
+    faces = np.zeros((1, 3), np.int32)
+    config = PhotometricConfig(select=("displacement", "displacement_resolution"), holdout_every=3)
+    chosen, record = model_selection.select_model(_fake_inputs(), faces, config)
+    # half beats quarter by more than the margin; full beats half by less.
+    assert record["chosen"] == {"displacement": True, "displacement_resolution": "half"}
+    assert chosen.displacement_resolution == "half"
+    assert record["heldout_sample_psnr"]["displacement_resolution"] == {
+        "quarter": 25.6, "half": 25.8, "full": 25.85}  # fmt: skip
+    # Without a displacement the resolution is moot: no candidate is fitted for it.
+    table[(True, "quarter")] = table[(True, "half")] = table[(True, "full")] = 24.0
+    seen.clear()
+    chosen, record = model_selection.select_model(_fake_inputs(), faces, config)
+    assert record["chosen"] == {"displacement": False, "displacement_resolution": "full"}
+    assert record["heldout_sample_psnr"]["displacement_resolution"] == {
+        "skipped": "displacement = false"}  # fmt: skip
+    assert len(seen) == 2

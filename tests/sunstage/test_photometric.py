@@ -411,3 +411,33 @@ def test_per_texel_specular_recovers_a_k_s_that_varies_inside_a_region():
     np.testing.assert_allclose(scale[0], 1.0, atol=1e-6)
     np.testing.assert_allclose(scale[3:, :3], 0.4, atol=0.05)
     np.testing.assert_allclose(scale[3:, 5:], 1.6, atol=0.05)
+
+
+def test_the_displacement_smoothness_weighs_the_same_surface_alike_at_every_resolution():
+    # One bowl of constant curvature on the UV square, sampled at 64² and at a quarter of
+    # that: the weighted Laplacian penalties must agree (unscaled, the coarse map's would be
+    # 256 times the fine one's).
+    def bump(size):
+        u = (np.arange(size) + 0.5) / size
+        return 1e-3 * (u[:, None] ** 2 + u[None, :] ** 2)
+
+    def penalty(size):
+        d = bump(size)
+        lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
+        return photometric.displacement_smoothness(SMALL, size, 64) * np.mean(lap * lap)
+
+    assert photometric.displacement_size(64, "quarter") == 16
+    assert photometric.displacement_size(32, "quarter") == 16  # never under 16
+    np.testing.assert_allclose(penalty(16), penalty(64), rtol=1e-3)
+
+
+def test_a_half_resolution_displacement_map_is_fitted(sunny, model):
+    config = dataclasses.replace(SMALL, texture_levels=1, sun_levels=0, alternations=2,
+                                 displacement_steps=24, displacement_resolution="half")  # fmt: skip
+    inputs, _ = truth_inputs(model, sunny, config)
+    fit = photometric.photometric_fit(inputs, np.asarray(model.faces), config)
+    d = np.asarray(fit.reflectance.displacement)
+    assert d.shape == (32, 32) and np.all(np.isfinite(d)) and np.abs(d).max() > 1e-6
+    assert fit.reflectance.albedo.shape[:2] == (64, 64)
+    with pytest.raises(ConfigError, match="displacement_resolution"):
+        PhotometricConfig(solver="adam", displacement_resolution="half")
