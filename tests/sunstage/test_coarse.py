@@ -497,3 +497,36 @@ def test_the_hairline_term_puts_the_skin_scalp_border_on_the_masks(model):
     assert np.nanmax(np.asarray(with_hairline.landmark_rmse_px)) < 3.0
     with pytest.raises(ConfigError, match="hairline_weight"):
         CoarseConfig(hairline_weight=-1.0)
+
+
+def test_the_adam_path_descends_the_same_hairline_cost_as_levenberg_marquardt(model):
+    """``_total_cost`` (what the paper schedule's Adam differentiates) and the normal
+    equations' cost agree with the hairline term on, and its gradient reaches the identity."""
+    from sunstage.coarse import (
+        _flat_frames,
+        _flat_shared,
+        _normal_equations,
+        _tile_budget,
+        _total_cost,
+    )
+
+    truth, cameras, _, observed = _hairline_case(model)
+    landmarks = project_landmarks(model, truth, cameras)
+    observations = LandmarkObservations(landmarks, jnp.ones(2, bool), cameras, jnp.arange(2))
+    face = FaceParams(truth.face.identity * 0.5, truth.face.log_scale)
+    frames, shared = _flat_frames(truth.frames), _flat_shared(face, truth.camera)
+    tiles = _tile_budget(model, frames, shared, observed.cameras)
+    costs = {}
+    for weight in (0.0, 1.0):
+        config = CoarseConfig(hairline_weight=weight)
+        lm_cost, _, _ = _normal_equations(frames, shared, jnp.asarray(0.0), model, observations,
+                                          observed, config, tiles, 512)  # fmt: skip
+        costs[weight] = float(lm_cost)
+        total = _total_cost(frames, shared, jnp.asarray(0.0), model, observations, observed,
+                            config, tiles)  # fmt: skip
+        np.testing.assert_allclose(float(total), float(lm_cost), rtol=1e-4)
+    assert costs[1.0] > costs[0.0] + 1.0  # the half-way identity leaves the hairline off
+    grad = jax.grad(lambda s: _total_cost(frames, s, jnp.asarray(0.0), model, observations,
+                                          observed, CoarseConfig(hairline_weight=1.0), tiles))(
+        shared)  # fmt: skip
+    assert np.all(np.isfinite(np.asarray(grad))) and float(jnp.abs(grad[:-2]).max()) > 0
