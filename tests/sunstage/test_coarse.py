@@ -183,17 +183,26 @@ def _off_mean_face(model):
 
 def test_silhouette_term_fixes_what_landmarks_leave_open(model):
     """A face outside the mean shape: landmarks alone leave the outline off; with the masks
-    the fitted skin matches them (IoU) and the outline's gradient moved the shape."""
+    the fitted skin matches them (IoU) and the outline's gradient moved the shape. The
+    silhouette cannot place the border between forehead and scalp (both cover the head):
+    the hairline term does, and the fitted skin matches the masks better still."""
     observations, masks = _off_mean_face(model)
     masks[3] = None  # a frame without a mask takes part through its landmarks only
     without = coarse_fit(model, observations, CoarseConfig(mask_weight=0.0), masks=masks)
     config = CoarseConfig(mask_levels=3, mask_steps=6)
     with_masks = coarse_fit(model, observations, config, masks=masks)
+    hairline = coarse_fit(model, observations, dataclasses.replace(config, hairline_weight=1.0),
+                          masks=masks)  # fmt: skip
     iou_without, iou_with = np.asarray(without.mask_iou), np.asarray(with_masks.mask_iou)
     assert np.isnan(iou_with[3]) and np.isnan(iou_without[3])
     assert np.nanmin(iou_with) > 0.95
     assert np.nanmean(iou_with) > np.nanmean(iou_without) + 0.01
     assert np.nanmax(np.asarray(with_masks.landmark_rmse_px)) < 3.0
+    iou_hairline = np.asarray(hairline.mask_iou)
+    assert np.nanmean(iou_hairline) > np.nanmean(iou_with) + 0.005, (iou_with, iou_hairline)
+    assert np.nanmax(np.asarray(hairline.landmark_rmse_px)) < 3.0
+    with pytest.raises(ConfigError, match="hairline_weight"):
+        CoarseConfig(hairline_weight=-1.0)
 
 
 def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
@@ -481,22 +490,6 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
         np.testing.assert_allclose(
             np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3 * float(jnp.abs(want).max())
         )
-
-
-def test_the_hairline_term_puts_the_skin_scalp_border_on_the_masks(model):
-    """Silhouettes cannot place the border between forehead and scalp (both cover the
-    head): the hairline term does, and the fitted skin matches the masks better."""
-    observations, masks = _off_mean_face(model)
-    base = CoarseConfig(mask_levels=1, mask_steps=12)
-    without = coarse_fit(model, observations, base, masks=masks)
-    with_hairline = coarse_fit(model, observations, dataclasses.replace(base, hairline_weight=1.0),
-                               masks=masks)  # fmt: skip
-    iou_without = float(np.nanmean(np.asarray(without.mask_iou)))
-    iou_with = float(np.nanmean(np.asarray(with_hairline.mask_iou)))
-    assert iou_with > iou_without + 0.005, (iou_without, iou_with)
-    assert np.nanmax(np.asarray(with_hairline.landmark_rmse_px)) < 3.0
-    with pytest.raises(ConfigError, match="hairline_weight"):
-        CoarseConfig(hairline_weight=-1.0)
 
 
 def test_the_adam_path_descends_the_same_hairline_cost_as_levenberg_marquardt(model):
