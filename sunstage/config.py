@@ -268,7 +268,9 @@ class PhotometricConfig:
     # from taking up the sun's low-frequency part (the paper's sky regularisers' role).
     sky_ridge: float = 1.0
     # The sky's SH order: 2 (9 coefficients per channel) or 1 (4: a constant and a
-    # gradient, for a sky the capture cannot tell more of, e.g. overcast).
+    # gradient, for a sky the capture cannot tell more of, e.g. overcast). Not in the
+    # default's select list: on nominal stability seed 9 the held-out frames scored order
+    # 1 at 26.247 and order 2 at 26.208 dB, and order 1 relit 25.66 against 25.69 dB.
     sky_order: Literal[1, 2] = 2
     shadows: Literal["soft", "hard", "off"] = "soft"
     shadow_resolution: int = 256
