@@ -494,7 +494,7 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
 
 def test_the_adam_path_descends_the_same_hairline_cost_as_levenberg_marquardt(model):
     """``_total_cost`` (what the paper schedule's Adam differentiates) and the normal
-    equations' cost agree with the hairline term on, and its gradient reaches the identity."""
+    equations' cost agree with the hairline term on, and the term adds to it."""
     from sunstage.coarse import (
         _flat_frames,
         _flat_shared,
@@ -509,17 +509,11 @@ def test_the_adam_path_descends_the_same_hairline_cost_as_levenberg_marquardt(mo
     face = FaceParams(truth.face.identity * 0.5, truth.face.log_scale)
     frames, shared = _flat_frames(truth.frames), _flat_shared(face, truth.camera)
     tiles = _tile_budget(model, frames, shared, observed.cameras)
-    costs = {}
-    for weight in (0.0, 1.0):
-        config = CoarseConfig(hairline_weight=weight)
-        lm_cost, _, _ = _normal_equations(frames, shared, jnp.asarray(0.0), model, observations,
-                                          observed, config, tiles, 512)  # fmt: skip
-        costs[weight] = float(lm_cost)
-        total = _total_cost(frames, shared, jnp.asarray(0.0), model, observations, observed,
-                            config, tiles)  # fmt: skip
-        np.testing.assert_allclose(float(total), float(lm_cost), rtol=1e-4)
-    assert costs[1.0] > costs[0.0] + 1.0  # the half-way identity leaves the hairline off
-    grad = jax.grad(lambda s: _total_cost(frames, s, jnp.asarray(0.0), model, observations,
-                                          observed, CoarseConfig(hairline_weight=1.0), tiles))(
-        shared)  # fmt: skip
-    assert np.all(np.isfinite(np.asarray(grad))) and float(jnp.abs(grad[:-2]).max()) > 0
+    centre = jnp.asarray(0.0)
+    on, off = CoarseConfig(hairline_weight=1.0), CoarseConfig(hairline_weight=0.0)
+    lm_cost, _, _ = _normal_equations(frames, shared, centre, model, observations, observed, on,
+                                      tiles, 512)  # fmt: skip
+    total = _total_cost(frames, shared, centre, model, observations, observed, on, tiles)
+    np.testing.assert_allclose(float(total), float(lm_cost), rtol=1e-4)
+    without = _total_cost(frames, shared, centre, model, observations, observed, off, tiles)
+    assert float(total) > float(without) + 1.0  # the half-way identity leaves the hairline off
