@@ -52,6 +52,7 @@ from jaxtyping import Array, Bool, Float, Int
 from renderer.antialias import antialias, blend_pixel_edges, pixel_edges
 from renderer.camera import PinholeCamera, rigid_inverse
 from renderer.geometry import triangle_neighbors
+from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize, tile_count
 from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
@@ -103,8 +104,8 @@ class MaskObservations(eqx.Module):
         bases: ``(V, 3, E + K)`` the model's expression then identity bases, vertex-major,
             so the outline Jacobian gathers contiguous rows.
         skin_distance: ``(N, h, w)`` signed distance in pixels to the mask's skin border:
-            positive on skin (255), negative elsewhere.
-        has_border: ``(N,)`` 1 where the frame's mask has skin and something else, else 0.
+            positive on skin (255), negative elsewhere; 0 on frames without a mask or
+            without a border (all skin or none), where the hairline term is then 0.
         hairline: ``(K,)`` the model vertices on the border of skin and scalp, which the
             silhouette alone leaves free (scalp and forehead both cover the head).
     """
@@ -115,7 +116,6 @@ class MaskObservations(eqx.Module):
     neighbors: Array
     bases: Float[Array, "V 3 B"]
     skin_distance: Float[Array, "N h w"]
-    has_border: Float[Array, " N"]
     hairline: Int[Array, " K"]
 
 
@@ -127,13 +127,12 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
     """
     width = int(resolution)
     height = max(1, round(cameras.height * width / cameras.width))
-    targets, weights, distances, borders = [], [], [], []
+    targets, weights, distances = [], [], []
     for mask in masks:
         if mask is None:
             targets.append(np.zeros((height, width), np.float32))
             weights.append(np.zeros((height, width), np.float32))
             distances.append(np.zeros((height, width), np.float32))
-            borders.append(0.0)
             continue
         mask = np.asarray(mask)
         if mask.shape != (cameras.height, cameras.width):
@@ -143,12 +142,12 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
             )
         # The capture format's rule, as sunstage.metrics.skin_iou reads it: 255 skin,
         # 128 ignored, anything else background.
-        skin = (mask == MASK_SKIN).astype(np.float32)
-        known = (mask != MASK_IGNORE).astype(np.float32)
         on_skin = mask == MASK_SKIN
-        borders.append(float(on_skin.any() and not on_skin.all()))
-        distances.append(_skin_distance(on_skin, (width, height)) if borders[-1] else
+        bordered = on_skin.any() and not on_skin.all()
+        distances.append(_skin_distance(on_skin, (width, height)) if bordered else
                          np.zeros((height, width), np.float32))  # fmt: skip
+        skin = on_skin.astype(np.float32)
+        known = (mask != MASK_IGNORE).astype(np.float32)
         skin = cv2.resize(skin, (width, height), interpolation=cv2.INTER_AREA)
         known = cv2.resize(known, (width, height), interpolation=cv2.INTER_AREA)
         targets.append(np.where(known > 0, skin / np.maximum(known, 1e-6), 0.0))
@@ -173,7 +172,6 @@ def mask_observations(model, masks, cameras: PinholeCamera, resolution: int) -> 
             )
         ),
         skin_distance=jnp.asarray(np.stack(distances), jnp.float32),
-        has_border=jnp.asarray(borders, jnp.float32),
         hairline=jnp.asarray(hairline_vertices(model), jnp.int32),
     )
 
@@ -479,22 +477,18 @@ def _coverage(frame_flat, face_flat, camera, neighbors, model, max_tiles: int):
     return pos_h, fragments, hard, antialias(hard, fragments, pos_h, faces, neighbors)[..., 0]
 
 
-def _sample_bilinear(image: Float[Array, "h w"], uv: Float[Array, "K 2"]) -> Float[Array, " K"]:
-    """Return ``image`` at pixel positions ``uv`` (centres at half-integers), clamped to
-    its border; differentiable in ``uv``."""
-    height, width = image.shape
-    x = jnp.clip(uv[:, 0] - 0.5, 0.0, width - 1.0)
-    y = jnp.clip(uv[:, 1] - 0.5, 0.0, height - 1.0)
-    x0 = jnp.minimum(jnp.floor(x), width - 2.0)
-    y0 = jnp.minimum(jnp.floor(y), height - 2.0)
-    fx, fy = x - x0, y - y0
-    c0, r0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    top = image[r0, c0] * (1 - fx) + image[r0, c0 + 1] * fx
-    bottom = image[r0 + 1, c0] * (1 - fx) + image[r0 + 1, c0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+def _uses_hairline(config: CoarseConfig, masks: MaskObservations) -> bool:
+    return config.hairline_weight > 0 and masks.hairline.shape[0] > 0
 
 
-def _hairline_residuals(uv, depth, fragments, skin_distance, has_border, config: CoarseConfig):
+def _hairline_points(pos_h, hairline):
+    """Return the hairline vertices' ``(uv (K, 2), depth (K,))`` from ``pos_h``; the depth
+    (which only decides visibility) carries no gradient."""
+    points = pos_h[hairline]
+    return points[:, :2] / points[:, 2:], jax.lax.stop_gradient(points[:, 2])
+
+
+def _hairline_residuals(uv, depth, fragments, skin_distance, config: CoarseConfig):
     """Return ``(K,)``: each hairline vertex's signed distance (pixels, bounded by
     ``coarse.hairline_scale_px``) to the mask's skin border, times the square root of
     ``coarse.hairline_weight``; 0 for vertices off the image or hidden behind the head.
@@ -510,21 +504,21 @@ def _hairline_residuals(uv, depth, fragments, skin_distance, has_border, config:
     drawn = fragments.triangle_id[row, col] >= 0
     visible = on_image & drawn & (depth > 0)
     visible &= depth <= fragments.depth[row, col] + config.hairline_depth_tolerance_m
-    distance = _sample_bilinear(skin_distance, uv)
+    # Pixel positions as texture coordinates (v up), for the renderer's bilinear lookup.
+    texture_uv = jnp.stack([uv[:, 0] / width, 1.0 - uv[:, 1] / height], axis=-1)
+    distance = sample_texture(skin_distance[..., None], texture_uv)[:, 0]
     bounded = distance / jnp.sqrt(1.0 + (distance / config.hairline_scale_px) ** 2)
-    scale = jnp.sqrt(config.hairline_weight * has_border)
-    return jnp.where(jax.lax.stop_gradient(visible), scale * bounded, 0.0)
+    return jnp.where(jax.lax.stop_gradient(visible), math.sqrt(config.hairline_weight) * bounded,
+                     0.0)  # fmt: skip
 
 
-def _hairline_terms(pos_h, fragments, skin_distance, has_border, hairline, bases, model,
-                    frame_flat, face_flat, camera, config: CoarseConfig):  # fmt: skip
+def _hairline_terms(pos_h, fragments, skin_distance, hairline, bases, model, frame_flat,
+                    face_flat, camera, config: CoarseConfig):  # fmt: skip
     """Return the hairline term's ``(cost, (A, B, C, g_x, g_s))`` for one frame."""
-    points = jax.lax.stop_gradient(pos_h[hairline])
-    depth = points[:, 2]
-    uv = points[:, :2] / depth[:, None]
+    uv, depth = _hairline_points(jax.lax.stop_gradient(pos_h), hairline)
 
     def residual(uv):
-        return _hairline_residuals(uv, depth, fragments, skin_distance, has_border, config)
+        return _hairline_residuals(uv, depth, fragments, skin_distance, config)
 
     r = residual(uv)
     # Each residual depends on its own vertex's (u, v): two directional derivatives give
@@ -584,8 +578,8 @@ def _vertex_jacobian(model, bases, ids, frame_flat, face_flat, camera):
     return jnp.concatenate([d_pos_h, d_focal[..., None]], axis=-1)
 
 
-def _mask_terms(frame_flat, face_flat, camera, target, weight, skin_distance, has_border,
-                masks, model, config, max_tiles: int, outline_budget: int):  # fmt: skip
+def _mask_terms(frame_flat, face_flat, camera, target, weight, skin_distance, masks, model,
+                config, max_tiles: int, outline_budget: int):  # fmt: skip
     """Return one frame's silhouette cost and its normal-equation blocks.
 
     The residual is ``sqrt(mask_weight * weight) * (coverage - target)`` per pixel, with the
@@ -647,10 +641,10 @@ def _mask_terms(frame_flat, face_flat, camera, target, weight, skin_distance, ha
     jac_x, jac_s = jac[:, : frame_flat.shape[0]], jac[:, frame_flat.shape[0] :]
     r = jnp.where(valid, residual.reshape(-1)[pixels], 0.0)
     blocks = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
-    if config.hairline_weight > 0 and masks.hairline.shape[0] > 0:
+    if _uses_hairline(config, masks):
         hair_cost, hair_blocks = _hairline_terms(
-            pos_h, fragments, skin_distance, has_border, masks.hairline, bases, model,
-            frame_flat, face_flat, camera, config,
+            pos_h, fragments, skin_distance, masks.hairline, bases, model, frame_flat,
+            face_flat, camera, config,
         )  # fmt: skip
         cost = cost + hair_cost
         blocks = tuple(a + b for a, b in zip(blocks, hair_blocks, strict=True))
@@ -722,20 +716,17 @@ def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks
         return cost
 
     def frame_mask_cost(item):
-        frame, camera, target, weight, skin_distance, has_border = item
+        frame, camera, target, weight, skin_distance = item
         pos_h, fragments, _, coverage = _coverage(frame, face_flat, camera, masks.neighbors,
                                                   model, max_tiles)  # fmt: skip
         cost = jnp.sum(config.mask_weight * weight * (coverage - target) ** 2)
-        if config.hairline_weight > 0 and masks.hairline.shape[0] > 0:
-            points = pos_h[masks.hairline]
-            uv = points[:, :2] / points[:, 2:]
-            r = _hairline_residuals(uv, jax.lax.stop_gradient(points[:, 2]), fragments,
-                                    skin_distance, has_border, config)  # fmt: skip
+        if _uses_hairline(config, masks):
+            uv, depth = _hairline_points(pos_h, masks.hairline)
+            r = _hairline_residuals(uv, depth, fragments, skin_distance, config)
             cost = cost + jnp.sum(r * r)
         return cost
 
-    items = (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance,
-             masks.has_border)  # fmt: skip
+    items = (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance)
     return cost + jnp.sum(jax.lax.map(frame_mask_cost, items))
 
 
@@ -832,8 +823,7 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
             lambda item: _mask_terms(
                 *item[:1], face_flat, *item[1:], masks, model, config, max_tiles, outline_budget
             ),
-            (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance,
-             masks.has_border),
+            (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance),
         )  # fmt: skip
         a, b, c = a + ma, b + mb, c + jnp.sum(mc, axis=0)
         g_x, g_s = g_x + mgx, g_s + jnp.sum(mgs, axis=0)

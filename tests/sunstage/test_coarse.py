@@ -342,7 +342,6 @@ def test_silhouette_normal_equations_match_forward_mode_through_all_vertices(mod
             target,
             weight,
             observed.skin_distance[0],
-            observed.has_border[0],
             observed,
             model,
             config,
@@ -465,11 +464,11 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
     camera = jax.tree.map(lambda leaf: leaf[0], observed.cameras)
     config = CoarseConfig(hairline_weight=2.0)
     tiles = _tile_budget(model, frames, shared, observed.cameras)
-    distance, border = observed.skin_distance[0], observed.has_border[0]
+    distance = observed.skin_distance[0]
     pos_h, fragments, _, _ = _coverage(frames[0], shared, camera, observed.neighbors, model, tiles)
     cost, (a, b, c, g_x, g_s) = _hairline_terms(
-        pos_h, fragments, distance, border, observed.hairline, observed.bases, model, frames[0],
-        shared, camera, config,
+        pos_h, fragments, distance, observed.hairline, observed.bases, model, frames[0], shared,
+        camera, config,
     )  # fmt: skip
     depth = pos_h[observed.hairline, 2]
 
@@ -477,7 +476,7 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
         posed = _posed_vertices(model, _unflat_face(s), x)
         points = with_focal(camera, _unflat_camera(s)).project(posed)[0][observed.hairline]
         uv = points[:, :2] / points[:, 2:]
-        return _hairline_residuals(uv, depth, fragments, distance, border, config)
+        return _hairline_residuals(uv, depth, fragments, distance, config)
 
     r = residual(frames[0], shared)
     jac_x, jac_s = jax.jacfwd(residual, argnums=(0, 1))(frames[0], shared)
