@@ -70,10 +70,12 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
     assert np.all(np.asarray(fit.reflectance.k_s) >= 0)
 
 
-def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
+def test_a_beckmann_fit_saves_and_loads_with_its_lobe(sunny, model, tmp_path):
+    """The Beckmann lobe fits and round-trips through the saved scene. That a fit's lobe
+    is the one its renders use is test_lightstage's test_relight_renders_with_the_fits_lobe
+    (rendering both lobes here as well took 17 of its 76 s, measured alone)."""
     from sunstage.capture import load_capture
     from sunstage.coarse import load_coarse_params
-    from sunstage.render_fit import FitRenderer
     from sunstage.scene_io import load_scene, save_scene
     from sunstage.truth_fit import write_truth_fit
 
@@ -91,19 +93,8 @@ def test_a_beckmann_fit_saves_and_renders_with_its_lobe(sunny, model, tmp_path):
     _, reflectance, _, record = load_scene(tmp_path / "fit")
     assert reflectance.specular_model == "beckmann"
     assert record["reflectance"]["specular_model"] == "beckmann"
-    # The two lobes light the same scene differently where there is a highlight.
-    camera, verts = frames[0].camera(), inputs.verts[0]
-    sun = (np.asarray(fit.lighting.sun_direction)[None], np.asarray(fit.lighting.sun_rgb)[None])
-    images = {}
-    for name in ("beckmann", "blinn_phong"):
-        shiny = photometric.Reflectance(
-            reflectance.albedo, reflectance.k_s * 0 + 0.5, reflectance.shininess,
-            reflectance.displacement, name,
-        )  # fmt: skip
-        images[name], _ = FitRenderer(model, shiny, fit.regions).render(
-            camera, verts, *sun, np.zeros((9, 3))
-        )
-    assert np.abs(images["beckmann"] - images["blinn_phong"]).max() > 0.02
+    np.testing.assert_allclose(np.asarray(reflectance.k_s), np.asarray(fit.reflectance.k_s),
+                               rtol=1e-6)  # fmt: skip
 
 
 def test_a_non_finite_step_is_undone_and_the_fit_goes_on(sunny, model, monkeypatch, caplog):
