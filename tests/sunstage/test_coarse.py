@@ -491,7 +491,7 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
         )
 
 
-def test_the_adam_path_descends_the_same_hairline_cost_as_levenberg_marquardt(model):
+def test_the_adam_paths_cost_has_the_same_hairline_term_as_levenberg_marquardt(model):
     """``_total_cost`` (what the paper schedule's Adam differentiates) and the normal
     equations' cost agree with the hairline term on, and the term adds to it."""
     from sunstage.coarse import (
