@@ -13,9 +13,10 @@ ablation changes one thing about that model, its other options fixed to the full
 choices. An ablation that forces what the selection chose anyway is the full model, and
 is marked so rather than fitted twice.
 
-The capture is the ``standard`` preset with ``FRAMES`` frames at ``SIZE``² (quick: 16
-frames at 96²), so that eight fits fit the benchmark's time. Resumable per fit
-(``ablation_runs/``). Writes ``ablations.json`` and the table ``ablations.md``.
+The capture is the ``standard`` preset with ``FRAMES`` frames at ``SIZE``², so that eight
+fits fit the benchmark's time (quick: ``bench.captures.quick_capture``, fitted in this
+process, the full model's fit shared with ``speed_accuracy``'s ``default``). Resumable per
+fit (``ablation_runs/``). Writes ``ablations.json`` and the table ``ablations.md``.
 """
 
 from __future__ import annotations
@@ -41,22 +42,25 @@ COLUMNS = (
     ("view", "ssim_aligned", "view SSIM"),
 )
 SIZE, FRAMES = 128, 48
-QUICK = dict(size=96, frames=16)
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ablations.json`` and ``ablations.md``."""
-    from bench.captures import synthesized
-    from bench.speed_accuracy import _fit
-    from sunstage.evaluate import evaluate
+    from bench.captures import QUICK, quick_capture, synthesized
+    from bench.fits import evaluated, run_fit
+    from bench.speed_accuracy import RUNS
     from sunstage.io import write_json, write_text
     from sunstage.synth.generate import config_for
 
     out_dir = pathlib.Path(out_dir)
-    size, frames = (QUICK["size"], QUICK["frames"]) if quick else (SIZE, FRAMES)
     work = out_dir / ("ablation_runs_quick" if quick else "ablation_runs")
-    capture = out_dir / "captures" / f"standard-{frames}x{size}"
-    synthesized(config_for("standard", frames=frames, size=size), capture)
+    if quick:
+        size, frames = QUICK["size"], QUICK["frames"]
+        capture = quick_capture(out_dir)
+    else:
+        size, frames = SIZE, FRAMES
+        capture = out_dir / "captures" / f"standard-{frames}x{size}"
+        synthesized(config_for("standard", frames=frames, size=size), capture)
     rows = {}
     chosen = None
     for config in ("default", *ABLATIONS):
@@ -64,12 +68,14 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             rows[config] = None
             continue
         fit_dir = work / config
+        if quick and config == "default":  # the quick capture's default fit, made once
+            fit_dir = out_dir / RUNS / "default"
         fit_config = config if chosen is None else _with_defaults_choices(config, chosen, work)
         if fit_config is None:  # the full model itself on this capture: not fitted twice
             rows[config] = {**rows["default"], "same_as_default": True}
             continue
-        wall, rss = _fit(capture, fit_dir, str(fit_config), "--restart")
-        metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
+        wall, rss = run_fit(capture, fit_dir, str(fit_config), "--restart", in_process=quick)
+        metrics = evaluated(fit_dir, capture)
         record = json.loads((fit_dir / "fit.json").read_text())
         rows[config] = {
             "wall_s": round(wall, 1),

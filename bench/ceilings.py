@@ -20,7 +20,6 @@ geometry and scene) and redone when their capture was rendered again. Writes
 
 from __future__ import annotations
 
-import json
 import pathlib
 import shutil
 
@@ -44,34 +43,29 @@ COLUMNS = (
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ceilings.json`` and ``ceilings.md``."""
     from bench import stability
-    from bench.speed_accuracy import _fit
     from sunstage.io import write_json, write_text
 
     out_dir = pathlib.Path(out_dir)
     # The stability benchmark's nominal captures and fits: a full `make bench` fits them once.
     work = out_dir / ("stability_runs_quick" if quick else "stability_runs")
-    quick_sizes = stability.QUICK
-    size, frames = (quick_sizes["size"], quick_sizes["frames"]) if quick else (
-        stability.SIZE, stability.FRAMES)  # fmt: skip
-    seeds = quick_sizes["nominal_seeds"] if quick else stability.NOMINAL_SEEDS
+    seeds = stability.QUICK_SEEDS["nominal_seeds"] if quick else stability.NOMINAL_SEEDS
     rows = []
     for seed in seeds:
-        nominal = stability._one(work, "nominal", "nominal", {}, {}, seed, size, frames, True,
-                                 _fit)  # fmt: skip
-        capture = work / "captures" / nominal["capture"]  # the one _one synthesized
+        nominal = stability._one(work, "nominal", "nominal", {}, {}, seed, True, quick)
+        capture = stability._capture(work, {}, seed, quick)  # the one _one synthesized
         dirs = {
-            "fit": work / "fits" / nominal["capture"],
+            "fit": out_dir / nominal["fit"],
             "true_geometry": work / "ceilings" / capture.name / "true_geometry",
             "true_scene": work / "ceilings" / capture.name / "true_scene",
         }
-        _true_scenes(capture, dirs["true_scene"], dirs["true_geometry"], stability.CONFIG, _fit)
+        _true_scenes(capture, dirs["true_scene"], dirs["true_geometry"], stability.CONFIG, quick)
         rows.append({"seed": seed, "capture": capture.name,
                      **{scene: _scores(dirs[scene], capture) for scene in SCENES}})  # fmt: skip
     result = {
         "benchmark": "ceilings",
         "quick": quick,
         "config": stability.CONFIG,
-        "capture": {"preset": "standard", "size": size, "frames": frames},
+        "capture": {"preset": "standard", **stability.capture_size(quick)},
         "summary": summary(rows),
         "runs": rows,
     }
@@ -80,10 +74,11 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     return result
 
 
-def _true_scenes(capture, scene_dir, geometry_dir, config: str, fit) -> None:
+def _true_scenes(capture, scene_dir, geometry_dir, config: str, quick: bool) -> None:
     """Write the true scene as a fit, and fit the photometric stage (``config``) on its
-    geometry."""
+    geometry (in this process when ``quick``)."""
     from bench.captures import older_than_capture
+    from bench.fits import run_fit
     from sunstage.truth_fit import write_truth_fit
 
     if older_than_capture(scene_dir / "fit.json", capture):
@@ -93,19 +88,14 @@ def _true_scenes(capture, scene_dir, geometry_dir, config: str, fit) -> None:
         shutil.rmtree(geometry_dir, ignore_errors=True)
         (geometry_dir / "coarse").mkdir(parents=True)
         shutil.copy(scene_dir / "coarse" / "params.npz", geometry_dir / "coarse" / "params.npz")
-    fit(capture, geometry_dir, config, "--stage", "photometric", "--restart")
+    run_fit(capture, geometry_dir, config, "--stage", "photometric", "--restart", in_process=quick)
 
 
 def _scores(fit_dir: pathlib.Path, capture: pathlib.Path) -> dict:
     """Return the columns' figures of ``sunstage evaluate`` on one scene (kept, reused)."""
-    from bench.captures import older_than_capture
-    from sunstage.evaluate import evaluate
+    from bench.fits import evaluated
 
-    scored = fit_dir / "evaluation" / "metrics.json"
-    if older_than_capture(scored, capture):
-        metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
-    else:
-        metrics = json.loads(scored.read_text())
+    metrics = evaluated(fit_dir, capture)
     groups = metrics["groups"]
     scores = {"relight": metrics["relight"]["psnr_aligned"]}
     scores.update({g: groups[g]["psnr_aligned"] for g in ("olat", "sun", "hdri") if g in groups})

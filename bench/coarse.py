@@ -1,12 +1,13 @@
 """Benchmark the coarse fit: Levenberg-Marquardt against the paper's Adam schedule.
 
-On the ``standard`` synthetic capture (200 frames at 224², quick: ``tiny`` with 24 frames at
-128²) with 1.5 px Gaussian noise added to the landmarks, as issue 5's criteria say:
+On the ``standard`` synthetic capture (200 frames at 224², quick:
+``bench.captures.quick_capture``'s) with 1.5 px Gaussian noise added to the landmarks, as
+issue 5's criteria say:
 the default config's wall time, landmark RMSE (against the noisy and the noiseless
 landmarks), skin-mask IoU, median head-rotation error, surface distance and scale error
 against the ground truth; then the ``paper`` config (Adam, the supplementary's learning
 rates) on the same inputs, until it reaches the default's final cost or runs out of time
-(50.5x the default's time, just past the goal of 50x; quick: 10x), reported as a time
+(50.5x the default's time, just past the goal of 50x; quick: 2x), reported as a time
 ratio (a lower bound when the cost is not reached). Writes ``coarse.json`` and the
 cost-vs-time chart ``coarse.png``.
 The capture is generated once into ``out_dir/captures/`` and reused.
@@ -31,14 +32,12 @@ LANDMARK_NOISE_PX = 1.5
 
 
 def _capture(quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
-    from bench.captures import synthesized
+    from bench.captures import quick_capture, synthesized
     from sunstage.synth.generate import config_for
 
     if quick:
-        folder, config = out_dir / "captures" / "tiny-24", config_for("tiny", frames=24, size=128)
-    else:
-        folder, config = out_dir / "captures" / "standard", config_for("standard")
-    return synthesized(config, folder)
+        return quick_capture(out_dir)
+    return synthesized(config_for("standard"), out_dir / "captures" / "standard")
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
@@ -105,7 +104,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     lm_fit, lm_trace = traced("default")
     lm = summary(lm_fit)
     # Just past the goal: stopping there shows the ratio is at least 50 without an hour more.
-    cap_s = (10.0 if quick else 50.5) * lm_fit.seconds
+    cap_s = (2.0 if quick else 50.5) * lm_fit.seconds
     adam_fit, adam_trace = traced(
         "paper", stop=lambda seconds, cost: cost <= lm_fit.cost or seconds > cap_s
     )

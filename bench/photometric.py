@@ -1,8 +1,8 @@
 """Benchmark the photometric fit on the ``standard`` capture against issue 6's criteria.
 
 Runs ``sunstage fit`` (coarse, then photometric, ``default`` config) on the Mitsuba-rendered
-``standard`` capture (quick: ``tiny`` with 24 frames at 128²), then scores the saved fit
-with ``sunstage evaluate`` (``sunstage/evaluate.py`` says how):
+``standard`` capture (quick: ``bench.captures.quick_capture``'s, fitted in this process),
+then scores the saved fit with ``sunstage evaluate`` (``sunstage/evaluate.py`` says how):
 
 - sun direction error (degrees) and the fit's own 1σ estimate;
 - training re-render PSNR on skin (sRGB, mask 255) of up to 24 frames;
@@ -60,16 +60,16 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     import matplotlib.pyplot as plt
 
     from bench.coarse import _capture
-    from bench.speed_accuracy import RUNS, _fit
-    from sunstage.evaluate import evaluate
+    from bench.fits import evaluated, run_fit
+    from bench.speed_accuracy import RUNS
     from sunstage.io import write_bytes_from_figure, write_json
 
     capture_dir = _capture(quick, out_dir)
     # The same fit as speed_accuracy's `default` (whichever runs first makes it).
     fit_dir = out_dir / RUNS / "default"
-    wall, peak_rss_gb = _fit(capture_dir, fit_dir, "default", "--restart")
+    wall, peak_rss_gb = run_fit(capture_dir, fit_dir, "default", "--restart", in_process=quick)
     record = json.loads((fit_dir / "fit.json").read_text())
-    metrics = evaluate(fit_dir, capture_dir, fit_dir / "evaluation")
+    metrics = evaluated(fit_dir, capture_dir)
     groups = metrics["groups"]
 
     def group_mean(names: tuple[str, ...], key: str) -> float | None:

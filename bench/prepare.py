@@ -2,7 +2,8 @@
 
 The video is a synthetic capture rendered by Mitsuba with a street scene behind the head,
 blinks and painted glare frames, encoded as MP4 by OpenCV (full: 120 frames at 384², the
-head half the frame height; quick: 48 frames at 256²). ``prepare`` runs three ways:
+head half the frame height; quick: 48 frames at 256², 16 of them written at 96², the quick
+captures' shape). ``prepare`` runs three ways:
 
 - ``dlib``: landmarks from dlib (when the ``[video]`` extra is installed), no focal length
   given (the default 26 mm equivalent, ~14% short here, calibrated from the closed turn);
@@ -14,8 +15,8 @@ rig yaw error after removing a global offset, landmark RMSE in video pixels (inn
 points, all 68, and by group), which injected blink and glare frames were dropped and
 which other frames were, the frames written and the seconds per stage. Then ``sunstage
 fit`` runs on the ``dlib`` capture (else ``given_landmarks``): video to sun direction,
-scored against the true sun after aligning the two worlds. Writes ``prepare.json`` and
-``prepare.png``.
+scored against the true sun after aligning the two worlds (quick: in this process,
+``bench.fits``). Writes ``prepare.json`` and ``prepare.png``.
 """
 
 from __future__ import annotations
@@ -23,9 +24,6 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
-import subprocess
-import sys
-import time
 
 import numpy as np
 
@@ -106,19 +104,16 @@ def _score(source: pathlib.Path, out: pathlib.Path, report: dict) -> dict:
     }  # fmt: skip
 
 
-def _fit(capture: pathlib.Path, source: pathlib.Path, out_dir: pathlib.Path) -> dict:
+def _fit(capture: pathlib.Path, source: pathlib.Path, out_dir: pathlib.Path, quick: bool) -> dict:
     """Fit the prepared capture (``sunstage fit``, both stages) and score its sun against
     the truth once the two worlds are aligned: the prepared world is the rig's own (first
     camera toward -z), so the rotation that best maps its cameras onto the true ones
     (Kabsch over all frames) carries the fitted sun into the true world."""
+    from bench.fits import run_fit
+
     fit = out_dir / "prepare_runs" / "fit"
     shutil.rmtree(fit, ignore_errors=True)
-    start = time.perf_counter()
-    subprocess.run(
-        [sys.executable, "-m", "sunstage.cli", "fit", str(capture), "--out", str(fit)],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
-    seconds = time.perf_counter() - start
+    seconds, _ = run_fit(capture, fit, "default", in_process=quick)
     coarse = json.loads((fit / "coarse" / "metrics.json").read_text())
     record = json.loads((fit / "fit.json").read_text())
     prepared = json.loads((capture / "transforms.json").read_text())
@@ -153,14 +148,17 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     landmarks = source / "landmarks.json"
     points = {str(i): f["sunstage"]["landmarks"] for i, f in enumerate(transforms["frames"])}
     landmarks.write_text(json.dumps(points))
-    keep = 24 if quick else 48
+    from bench.captures import QUICK
+
+    # What the prepared captures hold: quick, the shape of the other quick captures.
+    written = dict(frames=QUICK["frames"], size=QUICK["size"]) if quick else dict(frames=48)
     focal = transforms["fl_x"]
     runs = {
-        "given_landmarks": PrepareOptions(frames=keep, landmarks=landmarks),
-        "known_focal": PrepareOptions(frames=keep, landmarks=landmarks, focal_px=focal),
+        "given_landmarks": PrepareOptions(**written, landmarks=landmarks),
+        "known_focal": PrepareOptions(**written, landmarks=landmarks, focal_px=focal),
     }
     if dlib_available():
-        runs = {"dlib": PrepareOptions(frames=keep), **runs}
+        runs = {"dlib": PrepareOptions(**written), **runs}
     results = {}
     for name, options in runs.items():
         out = out_dir / "prepare_runs" / name
@@ -173,7 +171,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
                   "focal_px": focal, "renderer": "mitsuba", "quick": quick},
         "targets": TARGETS,
         "runs": results,
-        "fit_on_prepared": _fit(out_dir / "prepare_runs" / first, source, out_dir),
+        "fit_on_prepared": _fit(out_dir / "prepare_runs" / first, source, out_dir, quick),
         "dlib_installed": dlib_available(),
     }  # fmt: skip
     write_json(out_dir / "prepare.json", result)

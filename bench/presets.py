@@ -1,11 +1,13 @@
 """Flags where a capture cannot be trusted: the ``overcast`` and ``golden-hour`` presets.
 
-Each preset capture (Mitsuba; full: the preset as defined, 200 frames at 224²; quick: 24
-frames at 128²) is fitted with the ``default`` config. The issue's criterion: the matching
+Each preset capture (Mitsuba; full: the preset as defined, 200 frames at 224²; quick:
+``bench.captures.quick_capture``'s, fitted in this process) is fitted with the ``default``
+config. The issue's criterion: the matching
 flag (``OVERCAST``, ``TINTED_LIGHT``) is raised on its preset, and neither on ``standard``
-(which the photometric benchmark fits; here its fit from ``speed_accuracy`` is reused when
-there is one). Records each fit's flags, the numbers behind them (sun-to-sky ratio, the
-skin's chromaticity against real skin's), the sun error and the relighting PSNR.
+(the photometric benchmark's capture, whose ``default`` fit, shared with
+``speed_accuracy``, is reused when there is one). Records each fit's flags, the numbers
+behind them (sun-to-sky ratio, the skin's chromaticity against real skin's), the sun error
+and the relighting PSNR.
 
 Writes ``presets.json``.
 """
@@ -19,17 +21,18 @@ EXPECTED = {"overcast": "OVERCAST", "golden-hour": "TINTED_LIGHT"}
 
 
 def _capture(preset: str, quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
-    from bench.captures import synthesized
+    from bench.captures import quick_capture, synthesized
     from sunstage.synth.generate import config_for
 
-    overrides = dict(frames=24, size=128) if quick else {}
-    folder = out_dir / "captures" / f"{preset}{'-quick' if quick else ''}"
-    return synthesized(config_for(preset, **overrides), folder)
+    if quick:
+        return quick_capture(out_dir, preset)
+    return synthesized(config_for(preset), out_dir / "captures" / preset)
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/presets.json``."""
-    from bench.speed_accuracy import _fit, _scores
+    from bench.fits import run_fit
+    from bench.speed_accuracy import RUNS, _scores
     from sunstage.io import write_json
 
     out_dir = pathlib.Path(out_dir)
@@ -37,11 +40,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     for preset in ("standard", *EXPECTED):
         capture = _capture(preset, quick, out_dir)
         fit_dir = out_dir / "preset_fits" / capture.name
-        reuse = out_dir / "speed_accuracy_runs" / "default"
-        if preset == "standard" and not quick and (reuse / "fit.json").is_file():
-            fit_dir = reuse
-        elif not (fit_dir / "fit.json").is_file():
-            _fit(capture, fit_dir, "default", "--restart")
+        if preset == "standard":  # the same capture and config as speed_accuracy's default
+            fit_dir = out_dir / RUNS / "default"
+        run_fit(capture, fit_dir, "default", "--restart", in_process=quick)
         truth = json.loads((capture / "ground_truth" / "scene.json").read_text())
         scores = _scores(fit_dir, capture, truth["sun"]["direction"])
         diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]

@@ -367,17 +367,19 @@ def _machine() -> dict:
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the render timings and write them to ``out_dir/render.json`` (atomically).
 
-    ``quick`` times 224² only, with 5 repeats instead of 15 (about a minute); the full run
-    adds 512² (a few minutes on two cores).
+    ``quick`` times the 9k-triangle head at 224² only (the criterion's), with 5 repeats
+    instead of 15 (under a minute); the full run adds the 35k head and 512² (a few minutes
+    on two cores).
     """
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     resolutions = (224,) if quick else (224, 512)
+    meshes = ("head_9k",) if quick else tuple(MESHES)
     repeats = 5 if quick else 15
     machine = _machine()
     ours = [
         entry
-        for mesh_name in MESHES
+        for mesh_name in meshes
         for resolution in resolutions
         for entry in _ours(mesh_name, resolution, repeats)
     ]
@@ -385,7 +387,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     if machine.get("mitsuba"):
         mitsuba = [
             _mitsuba(mesh_name, resolution, spp, repeats)
-            for mesh_name in MESHES
+            for mesh_name in meshes
             for resolution in resolutions
             for spp in (1, 16)
         ]
@@ -423,7 +425,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             "fx_over_width": FOCAL_PER_WIDTH,
             "shadow_map": SHADOW_RESOLUTION,
             "albedo_texture": TEXTURE_SIZE,
-            "meshes": {name: head_mesh(count)[1].shape[0] for name, count in MESHES.items()},
+            "meshes": {name: head_mesh(MESHES[name])[1].shape[0] for name in meshes},
             "mitsuba": "llvm_ad_rgb direct integrator, diffuse, directional sun + constant sky",
         },
         "ours": ours,

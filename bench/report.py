@@ -54,15 +54,18 @@ def _scalars(record: dict, prefix: str = "") -> list[tuple[str, str]]:
 
 def _speed_accuracy(result: dict) -> list[str]:
     lines = [
-        "| config | wall time | peak RSS | relight PSNR | HDRI PSNR | view PSNR | sun error "
-        "| flags |",
+        f"Time: {result.get('seconds_are', 'wall time, each fit in its own process')}.",
+        "",
+        "| config | time | peak RSS | relight PSNR | HDRI PSNR | view PSNR | sun error | flags |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, row in result["configs"].items():
-        seconds = row.get("full_schedule_s_extrapolated", row["wall_s"])
+        # Results written before the in-process quick runs have no "seconds".
+        seconds = row.get("full_schedule_s_extrapolated", row.get("seconds", row["wall_s"]))
         note = " (extrapolated)" if "full_schedule_s_extrapolated" in row else ""
+        rss = "—" if row["peak_rss_gb"] is None else f"{row['peak_rss_gb']} GB"
         lines.append(
-            f"| {name} | {seconds:.0f} s{note} | {row['peak_rss_gb']} GB | "
+            f"| {name} | {seconds:.0f} s{note} | {rss} | "
             f"{_number(row['relight_psnr_aligned'])} | "
             f"{_number(row['relight_hdri_psnr_aligned'])} | "
             f"{_number(row['view_psnr_aligned'])} | {_number(row['sun_error_deg'])}° | "
@@ -166,6 +169,20 @@ def write_report(out_dir: pathlib.Path) -> pathlib.Path:
         lines += ["| benchmark | seconds (last run) |", "|---|---|"]
         lines += [f"| {name} | {seconds:.0f} |" for name, seconds in times.items()]
         lines += [f"| total | {sum(times.values()):.0f} |", ""]
+    run_file = out_dir / "bench_run.json"
+    if run_file.is_file():
+        run = json.loads(run_file.read_text())
+        lines.append(
+            f"The last `bench.run` ran {len(run['benchmarks'])} benchmarks in "
+            f"{run['wall_s']:.0f} s of wall time"
+            + (
+                ", in two lanes side by side: each benchmark's timings were measured with "
+                "the other lane running on the same cores."
+                if run["lanes"] == 2
+                else "."
+            )
+        )
+        lines.append("")
     for name in ORDER:
         lines += [f"## {name}", "", _summary_line(name), ""]
         path = out_dir / f"{name}.json"

@@ -1,5 +1,5 @@
 """Speed against accuracy: the ``fast``, ``default`` and ``accurate`` configs and the paper's
-schedule on the ``standard`` capture (quick: ``tiny`` with 24 frames at 128²).
+schedule on the ``standard`` capture (quick: ``bench.captures.quick_capture``'s).
 
 Each config runs ``sunstage fit`` from scratch and is scored by ``sunstage evaluate``: wall
 time against relighting PSNR (scale-aligned, OLAT and new-sun test frames; HDRI frames
@@ -23,17 +23,18 @@ first), and again with that cache warm, as every later fit on the machine runs
 (``sunstage fit`` keeps one by default). The paper's extrapolated time counts no
 compilation (per-epoch differences), so the warm ratio is the like-for-like one; both are
 reported.
+
+Quick: every fit runs in this process (``bench.fits``), so a fit compiles only what no
+earlier fit did; its time on the chart is its wall time less the seconds JAX spent
+compiling during it (``seconds``; ``wall_s`` beside it), and ``default_warm`` is the same
+fit again with all its programs compiled.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import shutil
-import subprocess
-import sys
-import time
 
 import numpy as np
 
@@ -46,40 +47,11 @@ PAPER_FULL = {"coarse": 2000, "photometric": 4000}
 RUNS = "speed_accuracy_runs"  # one folder per fit, kept between runs
 
 
-def _fit(
-    capture: pathlib.Path, out: pathlib.Path, config: str, *extra: str,
-    launcher: tuple[str, ...] = ("sunstage.cli",), env: dict | None = None,
-) -> tuple[float, float]:  # fmt: skip
-    """Run ``sunstage fit`` in its own process; return ``(wall seconds, peak RSS in GB)``.
-
-    ``launcher``: the module (and its leading arguments) that runs the CLI; ``env``: extra
-    environment variables. Resumable: a run that finished before (``out/run.json``) is not
-    repeated, unless the capture was rendered again since."""
-    done = out / "run.json"
-    if not older_than_capture(done, capture):
-        record = json.loads(done.read_text())
-        return record["wall_s"], record["peak_rss_gb"]
-    command = [sys.executable, "-m", *launcher, "fit", str(capture), "--out", str(out),
-               "--config", config, *extra]  # fmt: skip
-    start = time.perf_counter()
-    process = subprocess.Popen(command, env={**os.environ, **(env or {})})
-    _, status, usage = os.wait4(process.pid, 0)
-    process.returncode = os.waitstatus_to_exitcode(status)
-    if process.returncode != 0:
-        raise RuntimeError(f"sunstage fit --config {config} failed on {capture}")
-    # ru_maxrss is in kilobytes on Linux.
-    wall, rss = time.perf_counter() - start, round(usage.ru_maxrss / 1024**2, 2)
-    from sunstage.io import write_json
-
-    write_json(done, {"wall_s": round(wall, 2), "peak_rss_gb": rss, "command": command})
-    return wall, rss
-
-
 def _scores(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
-    from sunstage.evaluate import evaluate
+    from bench.fits import evaluated
     from sunstage.metrics import angle_deg
 
-    metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
+    metrics = evaluated(fit_dir, capture)
     record = json.loads((fit_dir / "fit.json").read_text())
 
     def mean(groups):
@@ -116,9 +88,26 @@ def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib
     return path
 
 
+def _row(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
+    """Return a fit's time (``seconds``: wall, less compilation for an in-process fit) and
+    its scores."""
+    from bench.fits import run_record
+
+    record = run_record(fit_dir)
+    seconds = record.get("wall_s_without_compiling", record["wall_s"])
+    timing = {
+        "seconds": round(seconds, 1),
+        "wall_s": round(record["wall_s"], 1),
+        "compile_s": record.get("compile_s"),
+        "peak_rss_gb": record["peak_rss_gb"],
+    }
+    return {**timing, **_scores(fit_dir, capture, truth_sun)}
+
+
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
     from bench.coarse import _capture
+    from bench.fits import run_fit
     from sunstage.io import write_json
     from sunstage.xla_flags import CACHE_VARIABLE, compilation_cache_folder
 
@@ -130,22 +119,21 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     own_cache = work / "compile_cache"
+    # In process (quick), the cache is the process's own: nothing to set.
+    cache_env = None if quick else {CACHE_VARIABLE: str(own_cache)}
     for name in CONFIGS:
         fit_dir = work / name
         env = None
         if name == "default":
-            if older_than_capture(fit_dir / "run.json", capture):
+            if not quick and older_than_capture(fit_dir / "run.json", capture):
                 shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
-            env = {CACHE_VARIABLE: str(own_cache)}
-        wall, rss = _fit(capture, fit_dir, name, "--restart", env=env)
-        rows[name] = {"wall_s": round(wall, 1), "peak_rss_gb": rss,
-                      **_scores(fit_dir, capture, truth_sun)}  # fmt: skip
+            env = cache_env
+        run_fit(capture, fit_dir, name, "--restart", env=env, in_process=quick)
+        rows[name] = _row(fit_dir, capture, truth_sun)
     # The same fit again, every program in the cache the cold one wrote.
     warm_dir = work / "default_warm"
-    wall, rss = _fit(capture, warm_dir, "default", "--restart",
-                     env={CACHE_VARIABLE: str(own_cache)})  # fmt: skip
-    rows["default_warm"] = {"wall_s": round(wall, 1), "peak_rss_gb": rss,
-                            **_scores(warm_dir, capture, truth_sun)}  # fmt: skip
+    run_fit(capture, warm_dir, "default", "--restart", env=cache_env, in_process=quick)
+    rows["default_warm"] = _row(warm_dir, capture, truth_sun)
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
     coarse_epochs = (2, 6) if quick else PAPER_COARSE_EPOCHS
@@ -153,7 +141,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     coarse_seconds = []
     for n in coarse_epochs:
         config = _paper_config(work, n, epochs)
-        _fit(capture, work / f"paper_coarse_{n}", str(config), "--stage", "coarse", "--restart")
+        run_fit(capture, work / f"paper_coarse_{n}", str(config), "--stage", "coarse",
+                "--restart", in_process=quick)  # fmt: skip
         metrics = json.loads((work / f"paper_coarse_{n}" / "coarse" / "metrics.json").read_text())
         coarse_seconds.append(metrics["seconds"])
     coarse_per_epoch = (coarse_seconds[1] - coarse_seconds[0]) / (
@@ -166,8 +155,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         shutil.rmtree(paper_dir, ignore_errors=True)
         shutil.copytree(work / "default" / "coarse", paper_dir / "coarse")
     config = _paper_config(work, coarse_epochs[0], epochs)
-    wall, rss = _fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart")
-    paper = {"wall_s": round(wall, 1), "peak_rss_gb": rss, **_scores(paper_dir, capture, truth_sun)}
+    run_fit(capture, paper_dir, str(config), "--stage", "photometric", "--restart",
+            in_process=quick)  # fmt: skip
+    paper = _row(paper_dir, capture, truth_sun)
     adam_rows = [h for h in json.loads((paper_dir / "fit.json").read_text())["history"]
                  if h["stage"] == "adam"]  # fmt: skip
     first, last = adam_rows[0], adam_rows[-1]
@@ -184,7 +174,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "(on the default's coarse fit); time extrapolated to the full schedule",
     })  # fmt: skip
     rows["paper"] = paper
-    default_s = rows["default"]["wall_s"]
+    default_s = rows["default"]["seconds"]
     cache = compilation_cache_folder()
     result = {
         "benchmark": "speed_accuracy",
@@ -193,9 +183,12 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         # None: every fit but default_warm compiled its programs, as on a fresh machine
         # (bench.run's default).
         "compile_cache": None if cache is None else str(cache),
+        "seconds_are": "wall time less compilation, fits in one process"
+        if quick
+        else "wall time, each fit in its own process",
         "configs": rows,
         "paper_over_default_time": round(full_s / default_s, 1),
-        "paper_over_default_warm_time": round(full_s / rows["default_warm"]["wall_s"], 1),
+        "paper_over_default_warm_time": round(full_s / rows["default_warm"]["seconds"], 1),
         "default_minus_paper_relight_psnr": round(
             rows["default"]["relight_psnr_aligned"] - paper["relight_psnr_aligned"], 3
         ),
@@ -217,7 +210,7 @@ def _chart(result: dict, path: pathlib.Path) -> None:
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
     for index, (name, row) in enumerate(rows.items()):
         paper = name == "paper"
-        seconds = row["full_schedule_s_extrapolated"] if paper else row["wall_s"]
+        seconds = row["full_schedule_s_extrapolated"] if paper else row["seconds"]
         style = {"marker": "s" if paper else "o", "markersize": 8, "color": f"C{index}",
                  "fillstyle": "none" if paper else "full"}  # fmt: skip
         label = {"paper": f"paper ({row.get('epochs_run')} epochs run, time extrapolated)",
@@ -226,13 +219,15 @@ def _chart(result: dict, path: pathlib.Path) -> None:
         right.plot([seconds], [row["sun_error_deg"]], linestyle="", label=label, **style)
         if not paper:
             along = row["sun_error_along_history"]
-            offset = row["wall_s"] - row["timings"]["photometric_total"]
+            # The photometric stage ends the fit; an in-process fit's history times include
+            # its compilations, so its start is placed no earlier than zero.
+            offset = max(row["seconds"] - row["timings"]["photometric_total"], 0.0)
             right.plot([offset + a["seconds"] for a in along],
                        [a["sun_error_deg"] for a in along], "-", color=f"C{index}",
                        alpha=0.4)  # fmt: skip
     for axis in (left, right):
         axis.set_xscale("log")
-        axis.set_xlabel("wall time, seconds (this CPU)")
+        axis.set_xlabel(f"seconds (this CPU): {result['seconds_are']}")
         axis.grid(alpha=0.3)
     left.set_ylabel("relighting PSNR, dB (aligned; OLAT + new sun)")
     right.set_ylabel("sun direction error, degrees")

@@ -23,7 +23,9 @@ flags (flagged successes / successes).
 ``NOMINAL_SEEDS`` seeds of the nominal capture and ``SEEDS`` of every other level: each
 ``default`` fit takes about five minutes here, so the full sweep takes about two hours
 alone. Quick: a smoke test (16 frames at 96², the nominal capture, overcast and a 45° turn,
-one seed each). Resumable: captures and finished fits are kept under ``stability_runs/``.
+one seed each; the captures are ``bench.captures.quick_capture``'s, the fits run in the
+benchmark's process, ``bench.fits``). Resumable: captures and finished fits are kept under
+``stability_runs/``.
 Writes ``stability.json`` and ``stability.png``.
 """
 
@@ -82,16 +84,26 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
 NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
 # Quick (a smoke test of the sweep, minutes): the nominal capture, overcast and a 45° turn.
 QUICK_LEVELS = {"sun_to_sky": (0, 2), "rotation": (2,)}
-QUICK = dict(size=96, frames=16, nominal_seeds=(0,), seeds=(0,))
+QUICK_SEEDS = dict(nominal_seeds=(0,), seeds=(0,))
 # Test frames: OLAT, new suns and HDRIs (what the relighting PSNR averages); no views.
 TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
 
 
-def _capture(work: pathlib.Path, overrides: dict, seed: int, size: int, frames: int):
-    from bench.captures import synthesized
+def capture_size(quick: bool) -> dict:
+    """The sweep's capture size: ``{"size": ..., "frames": ...}``."""
+    from bench.captures import QUICK
+
+    return {"size": QUICK["size"], "frames": QUICK["frames"]} if quick else {
+        "size": SIZE, "frames": FRAMES}  # fmt: skip
+
+
+def _capture(work: pathlib.Path, overrides: dict, seed: int, quick: bool):
+    from bench.captures import quick_capture, synthesized
     from sunstage.synth.generate import config_for
 
-    values = {"frames": frames, "size": size, "seed": seed, **TEST_FRAMES, **overrides}
+    if quick:  # the quick benchmarks' shared captures, beside this sweep's work folder
+        return quick_capture(work.parent, seed=seed, **overrides)
+    values = {"frames": FRAMES, "size": SIZE, "seed": seed, **TEST_FRAMES, **overrides}
     key = "_".join(f"{k}={v}" for k, v in sorted(values.items()) if k not in TEST_FRAMES)
     folder = work / "captures" / key
     return synthesized(config_for("standard", **values), folder)
@@ -119,11 +131,12 @@ def _noisy_landmarks(capture: pathlib.Path, sigma_px: float, seed: int) -> pathl
     return folder
 
 
-def _perturbed_fit(argv: list[str]) -> int:
+def main(argv: list[str]) -> int:
     """``python -m bench.stability DEGREES SEED fit ARGS...``: ``sunstage fit`` from a bad start.
 
     The coarse stage's PnP start is rotated, frame by frame, by ``DEGREES`` about a random
-    axis; the fit itself is unchanged."""
+    axis; the fit itself is unchanged (and the PnP start is back once it returns: a quick
+    run calls this in its own process)."""
     import cv2
     import equinox as eqx
     import jax.numpy as jnp
@@ -152,33 +165,34 @@ def _perturbed_fit(argv: list[str]) -> int:
         )
 
     coarse.initial_params = bad_start
-    return cli.main(rest)
+    try:
+        return cli.main(rest)
+    finally:
+        coarse.initial_params = pnp_start
 
 
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/stability.json``."""
-    from bench.speed_accuracy import _fit
     from sunstage.io import write_json
 
     out_dir = pathlib.Path(out_dir)
     work = out_dir / ("stability_runs_quick" if quick else "stability_runs")
-    size, frames = (QUICK["size"], QUICK["frames"]) if quick else (SIZE, FRAMES)
     rows = []
     for condition, levels in LEVELS.items():
         picked = [levels[i] for i in QUICK_LEVELS.get(condition, ())] if quick else levels
         for label, overrides, perturbation in picked:
             nominal = not overrides and not perturbation
-            seeds = ((QUICK["nominal_seeds"] if nominal else QUICK["seeds"]) if quick
-                     else (NOMINAL_SEEDS if nominal else SEEDS))  # fmt: skip
+            seeds = ((QUICK_SEEDS["nominal_seeds"] if nominal else QUICK_SEEDS["seeds"])
+                     if quick else (NOMINAL_SEEDS if nominal else SEEDS))  # fmt: skip
             for seed in seeds:
                 rows.append(_one(work, condition, label, overrides, perturbation, seed,
-                                 size, frames, nominal, _fit))  # fmt: skip
+                                 nominal, quick))  # fmt: skip
     summary = _summary(rows)
     result = {
         "benchmark": "stability",
         "quick": quick,
         "config": CONFIG,
-        "capture": {"preset": "standard", "size": size, "frames": frames},
+        "capture": {"preset": "standard", **capture_size(quick)},
         "success": {"sun_error_max_deg": SUN_ERROR_MAX_DEG, "relight_psnr_min": RELIGHT_PSNR_MIN},
         "summary": summary,
         "runs": rows,
@@ -188,11 +202,12 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     return result
 
 
-def _one(work, condition, label, overrides, perturbation, seed, size, frames, nominal, fit):
-    from sunstage.evaluate import evaluate
+def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
+    from bench.fits import evaluated, run_fit
+    from bench.speed_accuracy import RUNS
 
     # A nominal run is the same capture in every condition: fitted once.
-    capture = _capture(work, overrides, seed, size, frames)
+    capture = _capture(work, overrides, seed, quick)
     name = capture.name
     if "landmark_noise_px" in perturbation:
         capture = _noisy_landmarks(capture, perturbation["landmark_noise_px"], seed)
@@ -203,14 +218,12 @@ def _one(work, condition, label, overrides, perturbation, seed, size, frames, no
         degrees = perturbation["initial_rotation_deg"]
         fit_dir = work / "fits" / f"{name}_start{degrees}"
         launcher = ("bench.stability", str(degrees), str(seed))
+    if quick and nominal and seed == 0:  # the quick capture, whose default fit is shared
+        fit_dir = work.parent / RUNS / "default"
     if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or a stale capture's
         shutil.rmtree(fit_dir, ignore_errors=True)
-    wall, _ = fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher)
-    scored = fit_dir / "evaluation" / "metrics.json"
-    if not older_than_capture(scored, capture):  # the nominal fit, met again in the next condition
-        metrics = json.loads(scored.read_text())
-    else:
-        metrics = evaluate(fit_dir, capture, fit_dir / "evaluation")
+    wall, _ = run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, in_process=quick)
+    metrics = evaluated(fit_dir, capture)  # a nominal fit is met again in every condition
     diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]
     flags = diagnostics["flags"]
     relight = metrics["relight"]["psnr_aligned"]
@@ -221,6 +234,7 @@ def _one(work, condition, label, overrides, perturbation, seed, size, frames, no
         "nominal": nominal,
         "seed": seed,
         "capture": name,
+        "fit": str(fit_dir.relative_to(work.parent)),  # under the results folder
         "wall_s": round(wall, 1),
         "sun_error_deg": metrics["sun_error_deg"],
         "sun_direction_std_deg": diagnostics["sun_direction_std_deg"],
@@ -307,4 +321,4 @@ def _chart(result: dict, path: pathlib.Path) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(_perturbed_fit(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))

@@ -26,3 +26,52 @@ def test_bench_runs_what_is_missing_records_times_and_writes_the_report(tmp_path
     assert calls == [False]
     assert main(["bench", "--only", "model", "--out", str(out), "--force", "--quick"]) == 0
     assert calls == [False, True]
+
+
+class _FakeLane:
+    """Stands in for the second lane's process: records what it was given to run."""
+
+    def __init__(self, names, args, status):
+        self.names, self.status = names, status
+        (args.out / "bench_lane2.log").write_text("lane log line\n")
+
+    def wait(self):
+        return self.status
+
+
+def test_quick_runs_its_benchmarks_in_two_lanes_and_says_so(tmp_path, monkeypatch, capsys):
+    import bench.photometric
+    import bench.run
+
+    lanes = []
+
+    def start_lane(names, args):
+        lanes.append(_FakeLane(names, args, 0))
+        return lanes[-1]
+
+    def fake_run(quick, out_dir):
+        (out_dir / "photometric.json").write_text(json.dumps({"quick": quick}))
+        return {}
+
+    monkeypatch.setattr(bench.run, "_start_lane", start_lane)
+    monkeypatch.setattr(bench.photometric, "run", fake_run)
+    out = tmp_path / "results"
+    assert bench.run.main(["--quick", "--only", "model", "photometric", "--out", str(out)]) == 0
+    assert [lane.names for lane in lanes] == [["model"]]  # photometric ran here
+    assert (out / "photometric.json").is_file()
+    run = json.loads((out / "bench_run.json").read_text())
+    assert run["lanes"] == 2 and run["benchmarks"] == ["model", "photometric"]
+    assert "two lanes side by side" in (out / "report.md").read_text()
+    # One lane's benchmarks only, or --jobs 1: no second process.
+    assert bench.run.main(["--quick", "--force", "--only", "photometric", "--out", str(out)]) == 0
+    assert bench.run.main(["--quick", "--jobs", "1", "--force", "--only", "photometric",
+                           "--out", str(out)]) == 0  # fmt: skip
+    assert len(lanes) == 1
+    assert json.loads((out / "bench_run.json").read_text())["lanes"] == 1
+
+    # A failed second lane fails the run and shows the end of its log.
+    monkeypatch.setattr(bench.run, "_start_lane", lambda names, args: _FakeLane(names, args, 1))
+    capsys.readouterr()
+    assert bench.run.main(["--quick", "--force", "--only", "model", "photometric",
+                           "--out", str(out)]) == 1  # fmt: skip
+    assert "lane log line" in capsys.readouterr().err
