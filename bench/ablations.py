@@ -47,7 +47,7 @@ SIZE, FRAMES = 128, 48
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ablations.json`` and ``ablations.md``."""
     from bench.captures import QUICK, quick_capture, synthesized
-    from bench.fits import evaluated, run_fit
+    from bench.fits import evaluated, run_fit, run_record
     from bench.speed_accuracy import RUNS
     from sunstage.io import write_json, write_text
     from sunstage.synth.generate import config_for
@@ -77,8 +77,12 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         wall, rss = run_fit(capture, fit_dir, str(fit_config), "--restart", in_process=quick)
         metrics = evaluated(fit_dir, capture)
         record = json.loads((fit_dir / "fit.json").read_text())
+        # In one process (quick) a fit compiles only what no earlier one did: its time is
+        # shown less compilation, so that the first fit is not charged for the rest.
+        seconds = run_record(fit_dir).get("wall_s_without_compiling", wall)
         rows[config] = {
             "wall_s": round(wall, 1),
+            "seconds": round(seconds, 1),
             "peak_rss_gb": rss,
             **{f"{group}_{key}": metrics[group][key] for group, key, _ in COLUMNS},
             "sun_error_deg": metrics["sun_error_deg"],
@@ -148,7 +152,12 @@ def table(result: dict) -> str:
     lines = [
         f"Ablations on the `standard` capture ({capture['frames']} frames at "
         f"{capture['size']}²); PSNR (dB) and SSIM on skin, scale-aligned; best of each column "
-        "in bold.",
+        "in bold. Time: "
+        + (
+            "each fit's wall time less its compilation (the fits ran in one process)."
+            if result.get("quick")
+            else "each fit's wall time, in a process of its own."
+        ),
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
@@ -174,7 +183,7 @@ def table(result: dict) -> str:
             value = row[f"{group}_{key}"]
             text = f"{value:.2f}" if "psnr" in key else f"{value:.4f}"
             cells.append(f"**{text}**" if value == best[f"{group}_{key}"] else text)
-        cells += [f"{row['sun_error_deg']:.2f}°", f"{row['wall_s']:.0f} s"]
+        cells += [f"{row['sun_error_deg']:.2f}°", f"{row.get('seconds', row['wall_s']):.0f} s"]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     verdict = ["full model wins"] + [
         "yes" if result["full_model_wins"][f"{g}_{k}"] else "no" for g, k, _ in COLUMNS

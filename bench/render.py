@@ -202,9 +202,10 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     light = light_camera(sun_dir / jnp.linalg.norm(sun_dir), jnp.asarray(center), radius, 256)
     light_pos_h, _ = light.project(verts)
     neighbors = jnp.asarray(triangle_neighbors(faces_np))
+    tile_budget = _budget(pos_h, faces_np, camera.resolution)
     budgets = {
-        "budget": _budget(pos_h, faces_np, camera.resolution),
-        **_listed_pixel_budgets(verts, faces, neighbors, camera),
+        "budget": tile_budget,
+        **_listed_pixel_budgets(verts, faces, neighbors, camera, tile_budget),
         "shadow_budget": _budget(light_pos_h, faces_np, light.resolution),
     }
     args = (
@@ -261,22 +262,37 @@ def _ours(mesh_name, resolution, repeats) -> list[dict]:
     return results
 
 
-def _listed_pixel_budgets(verts, faces, neighbors, camera) -> dict[str, int]:
+def _listed_pixel_budgets(verts, faces, neighbors, camera, tile_budget) -> dict[str, int]:
     """Return static budgets, each the exact count + 10% + 256: ``pixel_budget`` of covered
     pixels and ``outline_budget`` of the pixels ``antialias`` may blend (past it, antialias
     would take its slower dense pass)."""
+    import jax
+
     from renderer.antialias import blend_candidate_count
     from renderer.rasterize import rasterize
 
-    pos_h, depth = camera.project(verts)
-    fragments = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True)
-    covered = int(fragments.mask.sum())
-    outline = int(blend_candidate_count(fragments, pos_h, faces, neighbors))
+    def counts(verts, faces, neighbors, camera):
+        pos_h, depth = camera.project(verts)
+        fragments = rasterize(pos_h, depth, faces, camera.resolution, cull_backfaces=True,
+                              max_tiles=tile_budget)  # fmt: skip
+        return fragments.mask.sum(), blend_candidate_count(fragments, pos_h, faces, neighbors)
+
+    # One program, as in _overflow (the tile budget holds: _overflow checks it).
+    covered, outline = (int(n) for n in jax.jit(counts)(verts, faces, neighbors, camera))
     return {"pixel_budget": int(1.1 * covered) + 256, "outline_budget": int(1.1 * outline) + 256}
 
 
 def _overflow(verts, faces, camera, light, budgets) -> bool:
     """Return whether any budget overflowed for this scene (none may)."""
+    import jax
+
+    # One program: run op by op, this compiled some 500 small ones (15 s of a 90 s run).
+    return bool(
+        jax.jit(functools.partial(_overflows, budgets=budgets))(verts, faces, camera, light)
+    )
+
+
+def _overflows(verts, faces, camera, light, budgets):
     from renderer.rasterize import covered_pixels, rasterize
 
     pos_h, depth = camera.project(verts)
@@ -293,7 +309,7 @@ def _overflow(verts, faces, camera, light, budgets) -> bool:
         cull_backfaces=True,
         max_tiles=budgets["shadow_budget"],
     )
-    return bool(listed.overflow) or bool(shadow.overflow)
+    return listed.overflow | shadow.overflow
 
 
 def _mitsuba(mesh_name, resolution, spp, repeats) -> dict:

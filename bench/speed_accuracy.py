@@ -42,6 +42,8 @@ from bench.captures import older_than_capture
 
 CONFIGS = ("fast", "default", "accurate")
 PAPER_COARSE_EPOCHS = (10, 40)
+# A quick epoch takes about a tenth of a second: 40 of them are a difference above the noise.
+QUICK_PAPER_COARSE_EPOCHS = (2, 42)
 PAPER_EPOCHS = 60
 PAPER_FULL = {"coarse": 2000, "photometric": 4000}
 RUNS = "speed_accuracy_runs"  # one folder per fit, kept between runs
@@ -107,7 +109,7 @@ def _row(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
     from bench.coarse import _capture
-    from bench.fits import run_fit
+    from bench.fits import run_fit, run_record
     from sunstage.io import write_json
     from sunstage.xla_flags import CACHE_VARIABLE, compilation_cache_folder
 
@@ -136,7 +138,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     rows["default_warm"] = _row(warm_dir, capture, truth_sun)
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
-    coarse_epochs = (2, 6) if quick else PAPER_COARSE_EPOCHS
+    coarse_epochs = QUICK_PAPER_COARSE_EPOCHS if quick else PAPER_COARSE_EPOCHS
     epochs = 10 if quick else PAPER_EPOCHS
     coarse_seconds = []
     for n in coarse_epochs:
@@ -144,10 +146,19 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         run_fit(capture, work / f"paper_coarse_{n}", str(config), "--stage", "coarse",
                 "--restart", in_process=quick)  # fmt: skip
         metrics = json.loads((work / f"paper_coarse_{n}" / "coarse" / "metrics.json").read_text())
-        coarse_seconds.append(metrics["seconds"])
+        # In one process the two runs need not compile alike (the second may find the
+        # first's programs): their compilation is taken out before the difference.
+        compiled = run_record(work / f"paper_coarse_{n}").get("compile_s") or 0.0
+        coarse_seconds.append(metrics["seconds"] - compiled)
     coarse_per_epoch = (coarse_seconds[1] - coarse_seconds[0]) / (
         coarse_epochs[1] - coarse_epochs[0]
     )
+    if coarse_per_epoch <= 0:
+        raise RuntimeError(
+            f"the paper's coarse epochs timed at {coarse_per_epoch:.4f} s each ({coarse_seconds} "
+            f"s for {coarse_epochs} epochs): the difference is below this machine's noise; "
+            f"delete {work}/paper_coarse_* and run again"
+        )
     # The photometric schedule on the default's coarse fit: the same geometry, so the two
     # photometric optimisers are compared on equal terms.
     paper_dir = work / "paper"

@@ -183,8 +183,8 @@ def rasterize_uv_labels(uvs: np.ndarray, uv_faces: np.ndarray, resolution: int) 
     Where triangles overlap, the last one wins; use :func:`uv_coverage_counts` to find overlaps.
     """
     labels = np.full((resolution, resolution), -1, dtype=np.int32)
-    for f, inside, rows, cols in _texels_inside(uvs, uv_faces, resolution, eps=-1e-9):
-        labels[rows[inside], cols[inside]] = f
+    faces, rows, cols = _texels_inside(uvs, uv_faces, resolution, eps=-1e-9)
+    np.maximum.at(labels, (rows, cols), faces)  # the last triangle is the highest index
     return labels
 
 
@@ -195,29 +195,50 @@ def uv_coverage_counts(uvs: np.ndarray, uv_faces: np.ndarray, resolution: int) -
     twice, so any count above 1 is a genuine overlap of UV triangles.
     """
     counts = np.zeros((resolution, resolution), dtype=np.int32)
-    for _, inside, rows, cols in _texels_inside(uvs, uv_faces, resolution, eps=1e-7):
-        np.add.at(counts, (rows[inside], cols[inside]), 1)
+    _, rows, cols = _texels_inside(uvs, uv_faces, resolution, eps=1e-7)
+    np.add.at(counts, (rows, cols), 1)
     return counts
 
 
+# Texels tested at once (one chunk of triangles' padded bounding boxes), bounding memory.
+_TEXELS_PER_CHUNK = 1 << 22
+
+
 def _texels_inside(uvs, uv_faces, resolution, eps):
-    """Yield (face, inside mask, rows, cols) for the texels in each triangle's bounding box."""
+    """Return ``(faces, rows, cols)`` int arrays: every texel centre inside a triangle (its
+    barycentrics all above ``eps``), with the triangle's index.
+
+    Vectorised over triangles: each is tested on its bounding box of texels, padded to the
+    next power of two in each direction so that triangles of a size class share one array
+    (a model has ~10k UV triangles; a loop over them took ~1 s per call).
+    """
     px = np.stack([uvs[:, 0] * resolution - 0.5, (1.0 - uvs[:, 1]) * resolution - 0.5], axis=1)
-    for f, (i, j, k) in enumerate(uv_faces):
-        tri = px[[i, j, k]]
-        lo = np.maximum(np.ceil(tri.min(axis=0) - 1e-9).astype(int), 0)
-        hi = np.minimum(np.floor(tri.max(axis=0) + 1e-9).astype(int), resolution - 1)
-        if (hi < lo).any():
-            continue
-        cols, rows = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
-        cols, rows = cols.ravel(), rows.ravel()
-        p = np.stack([cols, rows], axis=1).astype(np.float64)
-        a, b, c = tri
-        det = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        if abs(det) < 1e-18:
-            continue
-        w1 = ((p[:, 0] - a[0]) * (c[1] - a[1]) - (p[:, 1] - a[1]) * (c[0] - a[0])) / det
-        w2 = ((b[0] - a[0]) * (p[:, 1] - a[1]) - (b[1] - a[1]) * (p[:, 0] - a[0])) / det
-        w0 = 1.0 - w1 - w2
-        inside = (w0 > eps) & (w1 > eps) & (w2 > eps)
-        yield f, inside, rows, cols
+    tri = px[np.asarray(uv_faces)]  # (F, 3 corners, 2: column, row)
+    lo = np.maximum(np.ceil(tri.min(axis=1) - 1e-9).astype(int), 0)
+    hi = np.minimum(np.floor(tri.max(axis=1) + 1e-9).astype(int), resolution - 1)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    extent = hi - lo + 1
+    kept = np.flatnonzero((extent > 0).all(axis=1) & (np.abs(det) >= 1e-18))
+    padded = 2 ** np.ceil(np.log2(extent[kept])).astype(int)
+    found = []
+    for width, height in np.unique(padded, axis=0):
+        members = kept[(padded[:, 0] == width) & (padded[:, 1] == height)]
+        chunks = -(-len(members) * width * height // _TEXELS_PER_CHUNK)
+        for f in np.array_split(members, chunks):
+            cols = lo[f, 0, None, None] + np.arange(width)[None, None, :]
+            rows = lo[f, 1, None, None] + np.arange(height)[None, :, None]
+            ax, ay = a[f, 0, None, None], a[f, 1, None, None]
+            bx, by = b[f, 0, None, None], b[f, 1, None, None]
+            cx, cy = c[f, 0, None, None], c[f, 1, None, None]
+            d = det[f, None, None]
+            w1 = ((cols - ax) * (cy - ay) - (rows - ay) * (cx - ax)) / d
+            w2 = ((bx - ax) * (rows - ay) - (by - ay) * (cols - ax)) / d
+            w0 = 1.0 - w1 - w2
+            inside = (w0 > eps) & (w1 > eps) & (w2 > eps)
+            inside &= (cols <= hi[f, 0, None, None]) & (rows <= hi[f, 1, None, None])
+            hit, row, col = np.nonzero(inside)
+            found.append((f[hit], lo[f[hit], 1] + row, lo[f[hit], 0] + col))
+    if not found:
+        return (np.zeros(0, int),) * 3
+    return tuple(np.concatenate(parts) for parts in zip(*found, strict=True))

@@ -64,3 +64,36 @@ def test_coverage_counts_detect_overlap():
     labels = uv_mod.rasterize_uv_labels(uvs, faces[:1], 64)
     # The triangle's area is 0.32 of the square: texel count agrees within a few percent.
     assert abs((labels >= 0).mean() - 0.32) < 0.02
+
+
+def _labels_one_triangle_at_a_time(uvs, uv_faces, resolution):
+    """Reference: every texel centre tested against every triangle, the last one winning."""
+    rows, cols = np.mgrid[0:resolution, 0:resolution]
+    x, y = cols.astype(np.float64), rows.astype(np.float64)
+    labels = np.full((resolution, resolution), -1)
+    for index, corners in enumerate(uv_faces):
+        (ax, ay), (bx, by), (cx, cy) = (
+            (u * resolution - 0.5, (1.0 - v) * resolution - 0.5) for u, v in uvs[corners]
+        )
+        det = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(det) < 1e-18:
+            continue
+        w1 = ((x - ax) * (cy - ay) - (y - ay) * (cx - ax)) / det
+        w2 = ((bx - ax) * (y - ay) - (by - ay) * (x - ax)) / det
+        labels[(w1 > -1e-9) & (w2 > -1e-9) & (1.0 - w1 - w2 > -1e-9)] = index
+    return labels
+
+
+def test_uv_labels_match_testing_every_texel_against_every_triangle():
+    rng = np.random.default_rng(5)
+    # Small and large triangles, overlapping, some degenerate or outside the square.
+    uvs = np.concatenate(
+        [rng.uniform(-0.1, 1.1, (60, 2)), np.repeat(rng.uniform(0, 1, (1, 2)), 3, 0)]
+    )
+    uv_faces = np.concatenate([rng.integers(0, 60, (40, 3)), [[60, 61, 62]]])
+    small = rng.uniform(0, 1, (30, 1, 2)) + rng.normal(0, 0.02, (30, 3, 2))
+    uvs = np.concatenate([uvs, small.reshape(-1, 2)])
+    uv_faces = np.concatenate([uv_faces, 63 + np.arange(90).reshape(30, 3)])
+    for resolution in (16, 64):
+        expected = _labels_one_triangle_at_a_time(uvs, uv_faces, resolution)
+        assert np.array_equal(uv_mod.rasterize_uv_labels(uvs, uv_faces, resolution), expected)
