@@ -76,15 +76,19 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
 
     olat_out = out_dir / "relight_olat"
     directions = "fibonacci:33" if quick else "light-stage"
-    start = time.perf_counter()
-    status = main(
-        ["olat", str(fit_dir), "--out", str(olat_out), "--size", "512", "--directions", directions]
-    )
-    olat_s = time.perf_counter() - start
-    if status:
-        raise RuntimeError("sunstage olat failed")
+    runs = []  # quick: twice, the second with every program compiled
+    for _ in range(2 if quick else 1):
+        start = time.perf_counter()
+        status = main(["olat", str(fit_dir), "--out", str(olat_out), "--size", "512",
+                       "--directions", directions])  # fmt: skip
+        runs.append(time.perf_counter() - start)
+        if status:
+            raise RuntimeError("sunstage olat failed")
+        shutil.rmtree(olat_out)
     count = len(lightstage.light_directions(directions))
-    shutil.rmtree(olat_out)
+    olat_s = runs[0]
+    # 331 lights compile what 33 do once, and take ten times their warm time.
+    olat331_s = runs[-1] * 331 / count + (runs[0] - runs[-1])
 
     result = {
         "machine": "this CPU (see env)",
@@ -95,8 +99,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "env64_512_compile_s": round(env_compile, 2),
         "olat_lights": count,
         "olat_512_s": round(olat_s, 1),
-        "olat331_512_s": round(olat_s * 331 / count, 1),
-        "olat331_512_s_note": "measured" if count == 331 else f"scaled from {count} lights",
+        "olat331_512_s": round(olat331_s, 1),
+        "olat331_512_s_note": "measured"
+        if count == 331
+        else (f"{count} lights' warm time scaled to 331, plus the first run's compilation"),
         "targets": TARGETS,
     }
     result["meets"] = {key: result[key] <= target for key, target in TARGETS.items()}

@@ -5,12 +5,13 @@ writes its file atomically, so an interrupted run leaves no half-written result;
 ones also keep each finished fit and its scores, which ``--force`` reuses: delete a
 benchmark's runs folder to redo them). Ends by writing the report page, ``report.md``.
 
-``--quick`` runs its benchmarks in two lanes, ``LANES``, side by side in two processes (a
-quick run's fits are small and spend much of their time compiling on one core; two lanes
-keep both cores busy). Benchmarks that need the same capture or fit wait for whichever
-lane makes it first (``bench.captures.locked``); the second lane's output goes to
-``bench_lane2.log``. Quick timings are therefore measured with the other lane running, and
-say so (``report.md``); the full run is one lane, as its timings are the point.
+``--quick`` runs the benchmarks that time frames (``ALONE``) first, by themselves, then the
+rest in two lanes, ``LANES``, side by side in two processes (a quick run's fits are small
+and spend much of their time compiling; two lanes keep both cores busy). Benchmarks that
+need the same capture or fit wait for whichever lane makes it first
+(``bench.captures.locked``); the second lane's output goes to ``bench_lane2.log``. The
+lanes' timings are therefore measured with the other lane running, and say so
+(``report.md``); the full run is one lane, as its timings are the point.
 """
 
 from __future__ import annotations
@@ -39,14 +40,15 @@ BENCHMARKS = (
     "ceilings",
 )
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-# The quick run's two lanes, about equal in time. The first makes the shared quick capture
-# and its default fit; the second starts with what needs neither, so that by the time it
-# fits, the programs the first compiled are in the run's compilation cache.
+# Quick: the benchmarks whose figures are speeds run first, alone; then two lanes, about
+# equal in time. The first lane makes the shared default fit; the second starts with what
+# needs none, so that by the time it fits, the first's programs are in the run's cache.
+ALONE = ("model", "render", "synth", "relight")
 LANES = (
-    ("photometric", "speed_accuracy", "stability", "ceilings"),
-    ("model", "render", "synth", "coarse", "relight", "prepare", "presets", "ablations"),
+    ("photometric", "speed_accuracy", "ceilings"),
+    ("coarse", "prepare", "presets", "ablations", "stability"),
 )
-assert sorted(sum(LANES, ())) == sorted(BENCHMARKS)
+assert sorted(ALONE + sum(LANES, ())) == sorted(BENCHMARKS)
 LANE_LOG = "bench_lane2.log"
 
 
@@ -86,9 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     names = [name for name in BENCHMARKS if name in (args.only or BENCHMARKS)]
     lane = None
     start = time.perf_counter()
+    ran = list(names)
     if jobs == 2:
+        status = _run_benchmarks([name for name in names if name in ALONE], args)
+        names = [name for name in names if name not in ALONE]
         second = [name for name in names if name in LANES[1]]
-        if second and len(second) < len(names):
+        if status == 0 and second and len(second) < len(names):
             names = [name for name in names if name not in second]
             lane = _start_lane(second, args)
     try:
@@ -111,7 +116,6 @@ def main(argv: list[str] | None = None) -> int:
     from sunstage.io import write_json
 
     # The whole run: its wall time, and in how many lanes (bench_times.json has each part's).
-    ran = names + (second if lane is not None else [])
     write_json(args.out / "bench_run.json", {
         "wall_s": round(time.perf_counter() - start, 1), "lanes": 1 if lane is None else 2,
         "benchmarks": [name for name in BENCHMARKS if name in ran], "quick": args.quick,

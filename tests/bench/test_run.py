@@ -40,38 +40,47 @@ class _FakeLane:
 
 
 def test_quick_runs_its_benchmarks_in_two_lanes_and_says_so(tmp_path, monkeypatch, capsys):
+    import bench.coarse
+    import bench.model
     import bench.photometric
     import bench.run
 
-    lanes = []
+    events, lanes = [], []
 
     def start_lane(names, args):
+        events.append("lane")
         lanes.append(_FakeLane(names, args, 0))
         return lanes[-1]
 
-    def fake_run(quick, out_dir):
-        (out_dir / "photometric.json").write_text(json.dumps({"quick": quick}))
-        return {}
+    def fake(name):
+        def run(quick, out_dir):
+            events.append(name)
+            (out_dir / f"{name}.json").write_text(json.dumps({"quick": quick}))
+            return {}
+
+        return run
 
     monkeypatch.setattr(bench.run, "_start_lane", start_lane)
-    monkeypatch.setattr(bench.photometric, "run", fake_run)
+    monkeypatch.setattr(bench.model, "run", fake("model"))
+    monkeypatch.setattr(bench.photometric, "run", fake("photometric"))
+    monkeypatch.setattr(bench.coarse, "run", fake("coarse"))  # run here with --jobs 1
     out = tmp_path / "results"
-    assert bench.run.main(["--quick", "--only", "model", "photometric", "--out", str(out)]) == 0
-    assert [lane.names for lane in lanes] == [["model"]]  # photometric ran here
-    assert (out / "photometric.json").is_file()
+    only = ["--only", "model", "coarse", "photometric", "--out", str(out)]
+    assert bench.run.main(["--quick", *only]) == 0
+    # The timing benchmark alone first, then the second lane beside this one's photometric.
+    assert events == ["model", "lane", "photometric"]
+    assert [lane.names for lane in lanes] == [["coarse"]]
     run = json.loads((out / "bench_run.json").read_text())
-    assert run["lanes"] == 2 and run["benchmarks"] == ["model", "photometric"]
+    assert run["lanes"] == 2 and run["benchmarks"] == ["model", "coarse", "photometric"]
     assert "two lanes side by side" in (out / "report.md").read_text()
     # One lane's benchmarks only, or --jobs 1: no second process.
     assert bench.run.main(["--quick", "--force", "--only", "photometric", "--out", str(out)]) == 0
-    assert bench.run.main(["--quick", "--jobs", "1", "--force", "--only", "photometric",
-                           "--out", str(out)]) == 0  # fmt: skip
-    assert len(lanes) == 1
+    assert bench.run.main(["--quick", "--jobs", "1", "--force", *only]) == 0
+    assert len(lanes) == 1 and events[-3:] == ["model", "coarse", "photometric"]
     assert json.loads((out / "bench_run.json").read_text())["lanes"] == 1
 
     # A failed second lane fails the run and shows the end of its log.
     monkeypatch.setattr(bench.run, "_start_lane", lambda names, args: _FakeLane(names, args, 1))
     capsys.readouterr()
-    assert bench.run.main(["--quick", "--force", "--only", "model", "photometric",
-                           "--out", str(out)]) == 1  # fmt: skip
+    assert bench.run.main(["--quick", "--force", *only]) == 1
     assert "lane log line" in capsys.readouterr().err
