@@ -5,9 +5,9 @@ writes its file atomically, so an interrupted run leaves no half-written result;
 ones also keep each finished fit and its scores, which ``--force`` reuses: delete a
 benchmark's runs folder to redo them). Ends by writing the report page, ``report.md``.
 
-``--quick`` runs the benchmarks that time frames (``ALONE``) first, by themselves, then the
-rest in two lanes, ``LANES``, side by side in two processes (a quick run's fits are small
-and spend much of their time compiling; two lanes keep both cores busy). Benchmarks that
+``--quick`` runs the benchmarks that time rendered frames (``ALONE``) first, by themselves,
+then the rest in two lanes, ``LANES``, side by side in two processes (a quick run's fits
+are small and spend much of their time compiling; two lanes keep both cores busy). Benchmarks that
 need the same capture or fit wait for whichever lane makes it first
 (``bench.captures.locked``); the second lane's output goes to ``bench_lane2.log``. The
 lanes' timings are therefore measured with the other lane running, and say so
@@ -40,13 +40,13 @@ BENCHMARKS = (
     "ceilings",
 )
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-# Quick: the benchmarks whose figures are speeds run first, alone; then two lanes, about
+# Quick: the benchmarks whose figures are frame times run first, alone; then two lanes, about
 # equal in time. The first lane makes the shared default fit; the second starts with what
 # needs none, so that by the time it fits, the first's programs are in the run's cache.
-ALONE = ("model", "render", "synth", "relight")
+ALONE = ("render", "relight")
 LANES = (
-    ("photometric", "speed_accuracy", "ceilings"),
-    ("coarse", "prepare", "presets", "ablations", "stability"),
+    ("photometric", "speed_accuracy", "stability", "ceilings"),
+    ("model", "synth", "coarse", "prepare", "presets", "ablations"),
 )
 assert sorted(ALONE + sum(LANES, ())) == sorted(BENCHMARKS)
 LANE_LOG = "bench_lane2.log"

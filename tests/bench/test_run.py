@@ -41,8 +41,8 @@ class _FakeLane:
 
 def test_quick_runs_its_benchmarks_in_two_lanes_and_says_so(tmp_path, monkeypatch, capsys):
     import bench.coarse
-    import bench.model
     import bench.photometric
+    import bench.render
     import bench.run
 
     events, lanes = [], []
@@ -61,22 +61,22 @@ def test_quick_runs_its_benchmarks_in_two_lanes_and_says_so(tmp_path, monkeypatc
         return run
 
     monkeypatch.setattr(bench.run, "_start_lane", start_lane)
-    monkeypatch.setattr(bench.model, "run", fake("model"))
+    monkeypatch.setattr(bench.render, "run", fake("render"))
     monkeypatch.setattr(bench.photometric, "run", fake("photometric"))
     monkeypatch.setattr(bench.coarse, "run", fake("coarse"))  # run here with --jobs 1
     out = tmp_path / "results"
-    only = ["--only", "model", "coarse", "photometric", "--out", str(out)]
+    only = ["--only", "render", "coarse", "photometric", "--out", str(out)]
     assert bench.run.main(["--quick", *only]) == 0
     # The timing benchmark alone first, then the second lane beside this one's photometric.
-    assert events == ["model", "lane", "photometric"]
+    assert events == ["render", "lane", "photometric"]
     assert [lane.names for lane in lanes] == [["coarse"]]
     run = json.loads((out / "bench_run.json").read_text())
-    assert run["lanes"] == 2 and run["benchmarks"] == ["model", "coarse", "photometric"]
+    assert run["lanes"] == 2 and run["benchmarks"] == ["render", "coarse", "photometric"]
     assert "two lanes side by side" in (out / "report.md").read_text()
     # One lane's benchmarks only, or --jobs 1: no second process.
     assert bench.run.main(["--quick", "--force", "--only", "photometric", "--out", str(out)]) == 0
     assert bench.run.main(["--quick", "--jobs", "1", "--force", *only]) == 0
-    assert len(lanes) == 1 and events[-3:] == ["model", "coarse", "photometric"]
+    assert len(lanes) == 1 and events[-3:] == ["render", "coarse", "photometric"]
     assert json.loads((out / "bench_run.json").read_text())["lanes"] == 1
 
     # A failed second lane fails the run and shows the end of its log.
