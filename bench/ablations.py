@@ -48,7 +48,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ablations.json`` and ``ablations.md``."""
     from bench.captures import QUICK, quick_capture, synthesized
     from bench.fits import evaluated, run_fit, run_record
-    from bench.speed_accuracy import RUNS
+    from bench.speed_accuracy import default_fit
     from sunstage.io import write_json, write_text
     from sunstage.synth.generate import config_for
 
@@ -67,19 +67,22 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         if config in NO_COUNTERPART:
             rows[config] = None
             continue
-        fit_dir = work / config
-        if quick and config == "default":  # the quick capture's default fit, made once
-            fit_dir = out_dir / RUNS / "default"
         fit_config = config if chosen is None else _with_defaults_choices(config, chosen, work)
         if fit_config is None:  # the full model itself on this capture: not fitted twice
             rows[config] = {**rows["default"], "same_as_default": True}
             continue
-        wall, rss = run_fit(capture, fit_dir, str(fit_config), "--restart", in_process=quick)
+        if quick and config == "default":  # the quick capture's default fit, made once
+            fit_dir = default_fit(out_dir, quick)
+        else:
+            fit_dir = work / config
+            run_fit(capture, fit_dir, str(fit_config), "--restart", in_process=quick)
+        run = run_record(fit_dir)
+        wall, rss = run["wall_s"], run["peak_rss_gb"]
         metrics = evaluated(fit_dir, capture)
         record = json.loads((fit_dir / "fit.json").read_text())
         # In one process (quick) a fit compiles only what no earlier one did: its time is
         # shown less compilation, so that the first fit is not charged for the rest.
-        seconds = run_record(fit_dir).get("wall_s_without_compiling", wall)
+        seconds = run.get("wall_s_without_compiling", wall)
         rows[config] = {
             "wall_s": round(wall, 1),
             "seconds": round(seconds, 1),

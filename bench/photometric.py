@@ -60,14 +60,14 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     import matplotlib.pyplot as plt
 
     from bench.coarse import _capture
-    from bench.fits import evaluated, run_fit
-    from bench.speed_accuracy import RUNS
+    from bench.fits import evaluated, run_record
+    from bench.speed_accuracy import default_fit
     from sunstage.io import write_bytes_from_figure, write_json
 
     capture_dir = _capture(quick, out_dir)
-    # The same fit as speed_accuracy's `default` (whichever runs first makes it).
-    fit_dir = out_dir / RUNS / "default"
-    wall, peak_rss_gb = run_fit(capture_dir, fit_dir, "default", "--restart", in_process=quick)
+    fit_dir = default_fit(out_dir, quick)  # speed_accuracy's, whichever runs first makes it
+    run = run_record(fit_dir)
+    wall, peak_rss_gb = run["wall_s"], run["peak_rss_gb"]
     record = json.loads((fit_dir / "fit.json").read_text())
     metrics = evaluated(fit_dir, capture_dir)
     groups = metrics["groups"]

@@ -32,17 +32,18 @@ def _capture(preset: str, quick: bool, out_dir: pathlib.Path) -> pathlib.Path:
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/presets.json``."""
     from bench.fits import run_fit
-    from bench.speed_accuracy import RUNS, _scores
+    from bench.speed_accuracy import _scores, default_fit
     from sunstage.io import write_json
 
     out_dir = pathlib.Path(out_dir)
     rows = {}
     for preset in ("standard", *EXPECTED):
         capture = _capture(preset, quick, out_dir)
-        fit_dir = out_dir / "preset_fits" / capture.name
         if preset == "standard":  # the same capture and config as speed_accuracy's default
-            fit_dir = out_dir / RUNS / "default"
-        run_fit(capture, fit_dir, "default", "--restart", in_process=quick)
+            fit_dir = default_fit(out_dir, quick)
+        else:
+            fit_dir = out_dir / "preset_fits" / capture.name
+            run_fit(capture, fit_dir, "default", "--restart", in_process=quick)
         truth = json.loads((capture / "ground_truth" / "scene.json").read_text())
         scores = _scores(fit_dir, capture, truth["sun"]["direction"])
         diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]

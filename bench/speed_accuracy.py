@@ -90,6 +90,29 @@ def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib
     return path
 
 
+def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
+    """Return the folder of the ``default`` fit of this benchmark's capture, fitting it when
+    it is missing: the one fit that photometric, speed_accuracy and presets (``standard``)
+    share, and in a quick run ablations and stability too, whichever benchmark comes first.
+
+    Full: in a process of its own, writing this benchmark's own compilation cache
+    (emptied first), so that ``default_warm`` finds every program in it whoever made the
+    fit. Quick: in this process (``bench.fits``)."""
+    from bench.coarse import _capture
+    from bench.fits import run_fit
+    from sunstage.xla_flags import CACHE_VARIABLE
+
+    capture = _capture(quick, out_dir)
+    work = pathlib.Path(out_dir) / RUNS
+    fit_dir, own_cache, env = work / "default", work / "compile_cache", None
+    if not quick:
+        if older_than_capture(fit_dir / "run.json", capture):
+            shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
+        env = {CACHE_VARIABLE: str(own_cache)}
+    run_fit(capture, fit_dir, "default", "--restart", env=env, in_process=quick)
+    return fit_dir
+
+
 def _row(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
     """Return a fit's time (``seconds``: wall, less compilation for an in-process fit) and
     its scores."""
@@ -125,12 +148,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     cache_env = None if quick else {CACHE_VARIABLE: str(own_cache)}
     for name in CONFIGS:
         fit_dir = work / name
-        env = None
         if name == "default":
-            if not quick and older_than_capture(fit_dir / "run.json", capture):
-                shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
-            env = cache_env
-        run_fit(capture, fit_dir, name, "--restart", env=env, in_process=quick)
+            default_fit(out_dir, quick)
+        else:
+            run_fit(capture, fit_dir, name, "--restart", in_process=quick)
         rows[name] = _row(fit_dir, capture, truth_sun)
     # The same fit again, every program in the cache the cold one wrote.
     warm_dir = work / "default_warm"

@@ -203,8 +203,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
 
 
 def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
-    from bench.fits import evaluated, run_fit
-    from bench.speed_accuracy import RUNS
+    from bench.fits import evaluated, run_fit, run_record
+    from bench.speed_accuracy import default_fit
 
     # A nominal run is the same capture in every condition: fitted once.
     capture = _capture(work, overrides, seed, quick)
@@ -218,11 +218,13 @@ def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
         degrees = perturbation["initial_rotation_deg"]
         fit_dir = work / "fits" / f"{name}_start{degrees}"
         launcher = ("bench.stability", str(degrees), str(seed))
-    if quick and nominal and seed == 0:  # the quick capture, whose default fit is shared
-        fit_dir = work.parent / RUNS / "default"
-    if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or a stale capture's
-        shutil.rmtree(fit_dir, ignore_errors=True)
-    wall, _ = run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, in_process=quick)
+    if quick and nominal and seed == 0 and CONFIG == "default":  # the shared quick fit
+        fit_dir = default_fit(work.parent, quick)
+    else:
+        if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or stale
+            shutil.rmtree(fit_dir, ignore_errors=True)
+        run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, in_process=quick)
+    wall = run_record(fit_dir)["wall_s"]
     metrics = evaluated(fit_dir, capture)  # a nominal fit is met again in every condition
     diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]
     flags = diagnostics["flags"]
