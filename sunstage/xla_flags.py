@@ -21,7 +21,17 @@ nothing in the process has run a JAX computation yet.
 
 Compilation is also what a second fit on the same machine would repeat: the same steps at
 the same shapes. The command line therefore keeps compiled programs in a persistent cache
-(:func:`use_compilation_cache`), so that only a machine's first fit pays for them.
+(:func:`use_compilation_cache`), so that only a machine's first fit pays for them. Only
+for the programs another capture shares: model selection's choices and the tile budgets
+are compiled in, so the next seed of a 48-frame capture at 128² still took 140 s against
+the first's 171 s with the cache empty.
+
+XLA's backend optimisation level (``--xla_backend_optimization_level``, LLVM's -O) is left
+at its default of 2. Level 1 compiles faster and runs slower: the demo test's pipeline
+(cache off) 141 -> 88 s, of which compiling 86 -> 52 s; but the default fit of a 48-frame
+capture at 128² 183 -> 185 s (run side by side), its displacement steps 9.5 -> 25.1 s;
+and the test suite (two workers) 1153 -> 1320 s, with two tests failing on fits that
+ended elsewhere (measured 2026-12-21).
 
 Memory is the third: XLA:CPU allocates each run of a compiled program's temporaries as
 one block (150 MB for the render benchmark's 512² frame) and frees it at the end, and
