@@ -210,6 +210,18 @@ def tile_count(
     return jnp.sum(counts)
 
 
+def tile_budget(need: int, margin: float = 1.2) -> int:
+    """Return a ``max_tiles`` for a view that needs ``need`` slots (:func:`tile_count`):
+    ``need * margin + 256``, rounded up to a quarter of a power of two.
+
+    The budget is a static argument of whatever is compiled around :func:`rasterize`, so
+    the rounding is what lets nearby needs (other frames, light directions, captures of
+    the same size) share a compilation; it costs at most 25% more slots."""
+    want = int(need * margin) + 256
+    quantum = max(256, (1 << (want.bit_length() - 1)) // 4)
+    return -(-want // quantum) * quantum
+
+
 def _slot_counts(tri_h, faces, height, width, tile, near, cull_backfaces):
     """Return ``(counts, tiles_x, first, edges)`` for the triangles the rasterizer draws.
 

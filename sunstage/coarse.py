@@ -53,7 +53,7 @@ from renderer.antialias import antialias, blend_pixel_edges, pixel_edges
 from renderer.camera import PinholeCamera, rigid_inverse
 from renderer.geometry import triangle_neighbors
 from renderer.interpolate import sample_texture
-from renderer.rasterize import rasterize, tile_count
+from renderer.rasterize import rasterize, tile_budget, tile_count
 from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
 from sunstage.errors import SunstageError
@@ -865,7 +865,7 @@ def _damped_step(frames_flat, face_flat, blocks, damping, frame_free, face_free)
 
 def _tile_budget(model, frames_flat, face_flat, cameras: PinholeCamera) -> int:
     """Return a rasterizer tile budget for every frame's render, with margin."""
-    return int(_max_tile_need(frames_flat, face_flat, cameras, model) * 1.5) + 256
+    return tile_budget(int(_max_tile_need(frames_flat, face_flat, cameras, model)), margin=1.5)
 
 
 @eqx.filter_jit

@@ -57,7 +57,7 @@ from renderer.geometry import (
     vertex_normals,
 )
 from renderer.interpolate import sample_texture
-from renderer.rasterize import rasterize, tile_count
+from renderer.rasterize import rasterize, tile_budget, tile_count
 from renderer.shading import _SH_BAND, SPECULAR_MODELS, sh9_basis, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.capture import MASK_SKIN, triangle_mask_values
@@ -281,7 +281,7 @@ def gather_samples(
 
     need = max(int(_tile_need(jnp.asarray(verts[i]), faces, camera))
                for i, camera in enumerate(cameras))  # fmt: skip
-    budget = int(need * 1.2) + 256
+    budget = tile_budget(need)
     for i, camera in enumerate(cameras):
         if not np.all(np.isfinite(images[i])):
             raise PhotometricError(
@@ -776,7 +776,7 @@ class _Shadows:
         it (each new budget compiles the shadow pass again)."""
         need = int(_max_frame_shadow_need(self.verts[frames], self.faces, light_dir,
                                           self.config.shadow_resolution))  # fmt: skip
-        self.budget = max(self.budget, int(need * 1.2) + 256)
+        self.budget = max(self.budget, tile_budget(need))
 
     def grow_after_overflow(self, light_dir) -> None:
         """Grow the budget to every frame's need after a shadow pass toward ``light_dir``

@@ -23,7 +23,7 @@ from renderer.geometry import (
     triangle_neighbors,
 )
 from renderer.interpolate import interpolate, sample_texture, surface_normals
-from renderer.rasterize import rasterize, tile_count
+from renderer.rasterize import rasterize, tile_budget, tile_count
 from renderer.shading import SPECULAR_MODELS, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.photometric import Lighting, Reflectance, fibonacci_directions
@@ -239,14 +239,6 @@ _NORMALS = jax.jit(_covered_normals, static_argnames="budget")
 _SHADOW_NEED = jax.jit(_max_shadow_need, static_argnames="resolution")
 
 
-def _rounded_budget(need: int) -> int:
-    """Return a tile budget for ``need`` slots: 20% margin, rounded up to a quarter of a
-    power of two, so that nearby needs (other light directions) share a compilation."""
-    want = int(need * 1.2) + 256
-    quantum = max(256, (1 << (want.bit_length() - 1)) // 4)
-    return -(-want // quantum) * quantum
-
-
 class FitRenderer:
     """Renders one fit: jitted :func:`render_lights` / :func:`render_olat` with tile budgets
     that grow as views need them. Inputs and outputs are NumPy."""
@@ -307,7 +299,7 @@ class FitRenderer:
         # BUDGET_DIRECTIONS).
         pos_h, _ = camera.project(verts)
         need = int(tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True))
-        self._budget = max(self._budget, _rounded_budget(need))
+        self._budget = max(self._budget, tile_budget(need))
         shadow_need = 0
         if directions.shape[0]:
             shadow_need = int(
@@ -318,7 +310,7 @@ class FitRenderer:
             sphere_need = _SHADOW_NEED(verts, self.assets.faces, sphere, resolution=resolution)
             shadow_need = max(shadow_need, int(sphere_need))
         known = self._shadow_budget.get(resolution, 0)
-        self._shadow_budget[resolution] = max(known, _rounded_budget(shadow_need))
+        self._shadow_budget[resolution] = max(known, tile_budget(shadow_need))
         return self._known(resolution)
 
     def _known(self, resolution: int) -> dict | None:
@@ -422,7 +414,7 @@ class FitRenderer:
         verts = jnp.asarray(verts, jnp.float32)
         pos_h, _ = camera.project(verts)
         need = tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True)
-        budget = _rounded_budget(int(need))
+        budget = tile_budget(int(need))
         normal, overflow = _NORMALS(self.assets, camera, verts, budget=budget)
         assert not bool(overflow)
         return np.asarray(normal)

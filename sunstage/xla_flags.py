@@ -22,9 +22,10 @@ nothing in the process has run a JAX computation yet.
 Compilation is also what a second fit on the same machine would repeat: the same steps at
 the same shapes. The command line therefore keeps compiled programs in a persistent cache
 (:func:`use_compilation_cache`), so that only a machine's first fit pays for them. Only
-for the programs another capture shares: model selection's choices and the tile budgets
-are compiled in, so the next seed of a 48-frame capture at 128² still took 140 s against
-the first's 171 s with the cache empty.
+for the programs another capture shares: model selection's choices are compiled in (and
+the tile budgets, rounded by ``renderer.rasterize.tile_budget`` so that captures of one
+size mostly share them), so the next seed of a 48-frame capture at 128² still took 122 s
+against the first's 168 s with the cache empty (140 s before the budgets were rounded).
 
 XLA's backend optimisation level (``--xla_backend_optimization_level``, LLVM's -O) is left
 at its default of 2. Level 1 compiles faster and runs slower: the demo test's pipeline

@@ -24,7 +24,7 @@ from renderer.geometry import (
     triangle_neighbors,
 )
 from renderer.interpolate import interpolate, sample_texture, surface_normals
-from renderer.rasterize import rasterize, tile_count
+from renderer.rasterize import rasterize, tile_budget, tile_count
 from renderer.shading import blinn_phong, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
 from sunstage.capture import MASK_IGNORE, triangle_mask_values
@@ -168,7 +168,7 @@ class JaxHead:
         # budget, to find pixels whose first hit is a back face.
         need = int(tile_count(pos_h, faces, camera.resolution))
         if need > self.max_tiles:
-            self.max_tiles = int(need * 1.3) + 256
+            self.max_tiles = tile_budget(need, margin=1.3)
         if sun_dir is not None:
             shadow_need = int(
                 shadow_tile_count(
@@ -177,7 +177,7 @@ class JaxHead:
                 )
             )  # fmt: skip
             if shadow_need > self.shadow_tiles:
-                self.shadow_tiles = int(shadow_need * 1.3) + 256
+                self.shadow_tiles = tile_budget(shadow_need, margin=1.3)
         return self.max_tiles, self.shadow_tiles
 
     def gbuffer(self, camera, verts, *, use_maps: bool = True) -> dict:

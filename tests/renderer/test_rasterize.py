@@ -5,10 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given
+from hypothesis import strategies as st
 
 from renderer.camera import look_at_gl, pinhole_from_c2w_gl
 from renderer.interpolate import interpolate
-from renderer.rasterize import covered_pixels, rasterize, scatter_pixels, tile_count
+from renderer.rasterize import covered_pixels, rasterize, scatter_pixels, tile_budget, tile_count
 from tests.renderer.reference import jit_rasterize, rasterize_reference
 
 
@@ -176,6 +178,21 @@ def test_overflow_is_reported_under_jit():
     assert bool(run(pos_h, depth, faces, needed // 4))
     with pytest.raises(ValueError, match="max_tiles"):
         jax.jit(lambda p, d: rasterize(p, d, faces, camera.resolution).depth)(pos_h, depth)
+
+
+@given(st.integers(0, 10**8), st.sampled_from([1.0, 1.2, 1.3, 1.5]))
+def test_a_tile_budget_holds_its_need_and_its_margin_at_most_a_quarter_over(need, margin):
+    budget = tile_budget(need, margin)
+    want = int(need * margin) + 256
+    assert want <= budget <= max(1.25 * want, want + 255)
+    assert tile_budget(budget, 1.0) >= budget  # a budget is a need too
+
+
+def test_nearby_needs_share_a_tile_budget():
+    """A budget is compiled in: captures, frames and lights whose needs differ by a few
+    percent must get the same one, and an octave of needs only a few."""
+    assert tile_budget(4400, 1.5) == tile_budget(4500, 1.5) == 7168
+    assert len({tile_budget(need) for need in range(8192, 16384, 7)}) <= 5
 
 
 def test_culled_tile_count_is_what_the_culled_rasterizer_uses():

@@ -66,6 +66,7 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     import jax
     import jax.numpy as jnp
 
+    from renderer.rasterize import tile_budget
     from renderer.shadow import shadow_tile_count
     from sunstage import render_fit
     from sunstage.photometric import fibonacci_directions
@@ -86,9 +87,7 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     needs = np.asarray(need(jnp.asarray(sphere)))
     fewest, most = sphere[int(np.argmin(needs))], sphere[int(np.argmax(needs))]
     # Sized for the fewest slots alone, the budget would not hold the most.
-    assert render_fit._rounded_budget(int(needs.max())) > render_fit._rounded_budget(
-        int(needs.min())
-    )
+    assert tile_budget(int(needs.max())) > tile_budget(int(needs.min()))
     with compilations(caplog) as compiled:
         renderer.render(camera, verts, fewest, rgb[0], sky)
         renderer.render(camera, verts, most, rgb[0], sky)
