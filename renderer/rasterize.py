@@ -20,8 +20,6 @@ and ``Fragments.overflow`` reports when it was too small (the image then has hol
 
 from __future__ import annotations
 
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -212,14 +210,12 @@ def tile_count(
 
 def tile_budget(need: int, margin: float = 1.2) -> int:
     """Return a ``max_tiles`` for a view that needs ``need`` slots (:func:`tile_count`):
-    ``need * margin + 256``, rounded up to a quarter of a power of two.
+    ``need * margin + 256``, rounded up to one of four steps an octave.
 
     The budget is a static argument of whatever is compiled around :func:`rasterize`, so
     the rounding is what lets nearby needs (other frames, light directions, captures of
     the same size) share a compilation; it costs at most 25% more slots."""
-    want = int(need * margin) + 256
-    quantum = max(256, (1 << (want.bit_length() - 1)) // 4)
-    return -(-want // quantum) * quantum
+    return _round_up(int(need * margin) + 256, steps_per_octave=4)
 
 
 def _slot_counts(tri_h, faces, height, width, tile, near, cull_backfaces):
@@ -332,11 +328,13 @@ def _visibility(pos_h, depth, faces, height, width, *, tile, max_tiles, near, cu
     return tri_id.reshape(height, width), total > slots
 
 
-def _round_up(n: int) -> int:
-    """Return ``n`` rounded up to 1/16-octave steps (at most ~4.5% larger)."""
+def _round_up(n: int, steps_per_octave: int = 16) -> int:
+    """Return ``n`` rounded up to one of ``steps_per_octave`` (a power of two) steps per
+    octave, at least 256: 16 steps leave it at most ~4.5% larger, 4 at most 25%."""
     if n <= 256:
         return 256
-    step = 2 ** max(math.floor(math.log2(n)) - 4, 0)
+    shift = (n.bit_length() - 1) - (steps_per_octave.bit_length() - 1)
+    step = 1 << max(shift, 0)
     return -(-n // step) * step
 
 
