@@ -11,10 +11,11 @@ process made, so each in-process fit also records the seconds JAX spent compilin
 without them.
 
 The full benchmarks keep a process per fit: in-process buys little there, since captures
-of other seeds and conditions make other model-selection choices and tile budgets, which
-are compiled in. Two nominal stability captures (48 frames at 128², cache off) fitted in
-one process took 170 and 201 s, of which compiling 98 and 110 s; the first fit's scores
-were those of the same fit in a process of its own to every digit (2026-12-21).
+of other seeds and conditions make other model-selection choices, which are compiled in.
+Two nominal stability captures (48 frames at 128², cache off) fitted in one process took
+170 and 201 s, of which compiling 98 and 110 s; the first fit's scores were those of the
+same fit in a process of its own to every digit (2026-12-21, before the tile budgets were
+rounded: ``renderer.rasterize.tile_budget``).
 """
 
 from __future__ import annotations

@@ -90,6 +90,15 @@ def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib
     return path
 
 
+def _cache_env(work: pathlib.Path, quick: bool) -> dict | None:
+    """Return the environment that points a full run's fits at this benchmark's own
+    compilation cache, ``work/compile_cache``; None in a quick run, whose fits run in the
+    benchmark's process and use its cache."""
+    from sunstage.xla_flags import CACHE_VARIABLE
+
+    return None if quick else {CACHE_VARIABLE: str(work / "compile_cache")}
+
+
 def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
     """Return the folder of the ``default`` fit of this benchmark's capture, fitting it when
     it is missing: the one fit that photometric, speed_accuracy and presets (``standard``)
@@ -100,15 +109,12 @@ def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
     fit. Quick: in this process (``bench.fits``)."""
     from bench.coarse import _capture
     from bench.fits import run_fit
-    from sunstage.xla_flags import CACHE_VARIABLE
 
     capture = _capture(quick, out_dir)
     work = pathlib.Path(out_dir) / RUNS
-    fit_dir, own_cache, env = work / "default", work / "compile_cache", None
-    if not quick:
-        if older_than_capture(fit_dir / "run.json", capture):
-            shutil.rmtree(own_cache, ignore_errors=True)  # cold: compiles everything
-        env = {CACHE_VARIABLE: str(own_cache)}
+    fit_dir, env = work / "default", _cache_env(work, quick)
+    if env and older_than_capture(fit_dir / "run.json", capture):
+        shutil.rmtree(work / "compile_cache", ignore_errors=True)  # cold: compiles everything
     run_fit(capture, fit_dir, "default", "--restart", env=env, in_process=quick)
     return fit_dir
 
@@ -134,7 +140,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     from bench.coarse import _capture
     from bench.fits import run_fit, run_record
     from sunstage.io import write_json
-    from sunstage.xla_flags import CACHE_VARIABLE, compilation_cache_folder
+    from sunstage.xla_flags import compilation_cache_folder
 
     out_dir = pathlib.Path(out_dir)
     capture = _capture(quick, out_dir)
@@ -143,9 +149,6 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work = out_dir / RUNS
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
-    own_cache = work / "compile_cache"
-    # In process (quick), the cache is the process's own: nothing to set.
-    cache_env = None if quick else {CACHE_VARIABLE: str(own_cache)}
     for name in CONFIGS:
         fit_dir = work / name
         if name == "default":
@@ -155,7 +158,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         rows[name] = _row(fit_dir, capture, truth_sun)
     # The same fit again, every program in the cache the cold one wrote.
     warm_dir = work / "default_warm"
-    run_fit(capture, warm_dir, "default", "--restart", env=cache_env, in_process=quick)
+    run_fit(capture, warm_dir, "default", "--restart", env=_cache_env(work, quick),
+            in_process=quick)  # fmt: skip
     rows["default_warm"] = _row(warm_dir, capture, truth_sun)
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
