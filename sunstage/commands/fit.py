@@ -164,7 +164,8 @@ def _report(fit, path: Path) -> None:
         "",
         f"- Flags: {', '.join(d['flags']) or 'none'}",
         f"- Sun direction (world, toward the sun): {_rounded(fit.lighting.sun_direction, 4)}"
-        f" ± {d['sun_direction_std_deg']:.2f}° (1σ, Gauss-Newton)",
+        f" ± {d['sun_direction_std_deg']:.2f}° (1σ from pixel noise and per-frame errors; an "
+        "error in the head's shape adds to it unseen)",
         f"- Sun RGB irradiance: {_rounded(fit.lighting.sun_rgb, 3)}; "
         f"sun-to-sky ratio {d['sun_to_sky_ratio']:.2f}",
         f"- Skin-sample PSNR (sRGB): {d.get('train_sample_psnr')} dB training frames, "
