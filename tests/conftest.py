@@ -25,6 +25,13 @@ jax.config.update("jax_enable_x64", False)
 # the fits the tests run (and kill) in subprocesses do not write to it. A size limit turns
 # on the cache's file locks, which the two workers need. SUNSTAGE_TESTS_JAX_CACHE=off
 # runs without it.
+# Programs compiled in under 0.3 s are left out: about 9,000 of them (one-operation
+# programs, jnp called outside jit at a shape not seen before) took 299 of the 1,300 s the
+# suite compiled on 2026-12-21, but caching them as well made tests/renderer and
+# tests/morphable take 648 s instead of 337 (writing and locking an entry costs more than
+# such a compile), and they are new shapes, not repeats: keeping every module's compiled
+# code instead of releasing it (_release_compiled_code) compiled 11% fewer of them and
+# took as long (328 s against 333 in pytest's timing, within this machine's noise).
 _CACHE_VARIABLE = "SUNSTAGE_TESTS_JAX_CACHE"
 _OWNS_CACHE = _CACHE_VARIABLE not in os.environ
 if _OWNS_CACHE:
