@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 
 import numpy as np
@@ -21,14 +20,7 @@ from sunstage.cli import main
 from sunstage.synth import sky as sky_mod
 from sunstage.synth.generate import config_for, synthesize
 
-# The tiny preset's target is 30 s, and bench/synth.py times it against that, alone: 12 to
-# 20 s in the quick benchmarks' runs. Here it runs beside the other test worker's
-# compilations and its time is theirs too: 13 to 29 s in two-worker runs, and 43.9 s in a
-# clean-clone run of 2026-12-21 on which the whole suite took 1578 s instead of 974. So the
-# test guards against a slowdown that no neighbour explains, and the benchmark holds the
-# target.
 TINY_SECONDS = 30.0
-TINY_SECONDS_BESIDE_A_WORKER = 3 * TINY_SECONDS
 
 
 @pytest.fixture(scope="module")
@@ -43,8 +35,7 @@ def tiny(tmp_path_factory):
 def test_tiny_preset_is_fast(tiny):
     _, seconds = tiny
     print(f"tiny preset: {seconds:.1f} s")
-    shared = "PYTEST_XDIST_WORKER" in os.environ
-    assert seconds <= (TINY_SECONDS_BESIDE_A_WORKER if shared else TINY_SECONDS)
+    assert seconds <= TINY_SECONDS
 
 
 def test_tiny_capture_loads_with_everything(tiny):
