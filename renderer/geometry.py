@@ -56,6 +56,52 @@ def vertex_normals(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"]) -> Floa
     return safe_normalize(summed)
 
 
+def vertex_faces(faces: np.ndarray, n_verts: int) -> np.ndarray:
+    """Return ``(V, D)`` int32: the faces around each vertex, padded with ``F`` (one past
+    the last face); ``D`` is the largest valence."""
+    faces = np.asarray(faces)
+    flat = faces.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    owner = np.repeat(np.arange(faces.shape[0]), 3)[order]
+    counts = np.bincount(flat, minlength=n_verts)
+    slot = np.arange(flat.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    table = np.full((n_verts, max(int(counts.max(initial=0)), 1)), faces.shape[0], np.int32)
+    table[flat[order], slot] = owner
+    return table
+
+
+def vertex_normals_at(
+    verts: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    incidence: Int[Array, "V D"],
+    vertex_ids: Int[Array, " ..."],
+) -> Float[Array, "... 3"]:
+    """Return :func:`vertex_normals` of the vertices ``vertex_ids`` only, by a gather over
+    ``incidence`` (:func:`vertex_faces`) instead of a scatter over every face.
+
+    For a few vertices, or under forward-mode derivatives with many tangents: XLA's scatter
+    on CPU runs one update at a time, its gather vectorises.
+    """
+    padded = jnp.concatenate([face_normals(verts, faces), jnp.zeros((1, 3), verts.dtype)])
+    return safe_normalize(padded[incidence[vertex_ids]].sum(axis=-2))
+
+
+def _face_uv_derivatives(verts, faces, uvs, uv_faces):
+    """Return per-face ``(dp/du w, dp/dv w, w)``, ``w`` the UV area (0 where degenerate)."""
+    tri = verts[faces]
+    tri_uv = uvs[uv_faces]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    d1, d2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
+    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    ok = jnp.abs(det) > _TINY
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)[:, None]
+    dp_du = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * inv
+    dp_dv = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * inv
+    # Weight by UV area so that tiny UV triangles (huge derivatives) do not dominate.
+    weight = jnp.abs(det)[:, None] * 0.5
+    return dp_du * weight, dp_dv * weight, weight
+
+
 def uv_tangents(
     verts: Float[Array, "V 3"],
     faces: Int[Array, "F 3"],
@@ -68,22 +114,32 @@ def uv_tangents(
     they are area-weighted onto the *UV* vertices, so the frames never average across a
     UV seam. Faces whose UV triangle is degenerate contribute nothing.
     """
-    tri = verts[faces]
-    tri_uv = uvs[uv_faces]
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    d1, d2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
-    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-    ok = jnp.abs(det) > _TINY
-    inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)[:, None]
-    dp_du = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * inv
-    dp_dv = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * inv
-    # Weight by UV area so that tiny UV triangles (huge derivatives) do not dominate.
-    weight = jnp.abs(det)[:, None] * 0.5
+    du, dv, weight = _face_uv_derivatives(verts, faces, uvs, uv_faces)
     flat = uv_faces.reshape(-1)
     size = (uvs.shape[0], 3)
     sum_w = jnp.zeros((uvs.shape[0], 1), verts.dtype).at[flat].add(jnp.repeat(weight, 3, axis=0))
-    sum_u = jnp.zeros(size, verts.dtype).at[flat].add(jnp.repeat(dp_du * weight, 3, axis=0))
-    sum_v = jnp.zeros(size, verts.dtype).at[flat].add(jnp.repeat(dp_dv * weight, 3, axis=0))
+    sum_u = jnp.zeros(size, verts.dtype).at[flat].add(jnp.repeat(du, 3, axis=0))
+    sum_v = jnp.zeros(size, verts.dtype).at[flat].add(jnp.repeat(dv, 3, axis=0))
+    safe_w = jnp.where(sum_w > 0, sum_w, 1.0)
+    return sum_u / safe_w, sum_v / safe_w
+
+
+def uv_tangents_at(
+    verts: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    uvs: Float[Array, "U 2"],
+    uv_faces: Int[Array, "F 3"],
+    uv_incidence: Int[Array, "U D"],
+    uv_ids: Int[Array, " ..."],
+) -> tuple[Float[Array, "... 3"], Float[Array, "... 3"]]:
+    """Return :func:`uv_tangents` of the UV vertices ``uv_ids`` only, by a gather over
+    ``uv_incidence`` (:func:`vertex_faces` of ``uv_faces``); see :func:`vertex_normals_at`."""
+    du, dv, weight = _face_uv_derivatives(verts, faces, uvs, uv_faces)
+    pad = jnp.zeros((1, 3), verts.dtype)
+    around = uv_incidence[uv_ids]
+    sum_u = jnp.concatenate([du, pad])[around].sum(axis=-2)
+    sum_v = jnp.concatenate([dv, pad])[around].sum(axis=-2)
+    sum_w = jnp.concatenate([weight, pad[:, :1]])[around].sum(axis=-2)
     safe_w = jnp.where(sum_w > 0, sum_w, 1.0)
     return sum_u / safe_w, sum_v / safe_w
 

@@ -299,6 +299,18 @@ class PhotometricConfig:
     # frames scored full 26.291 / 25.818, half 26.273 / 25.797, quarter 26.205 / 25.629 dB,
     # so the margin kept quarter and half, which relit 25.79 -> 25.64 and 27.76 -> 27.63 dB.
     displacement_resolution: Literal["quarter", "half", "full"] = "full"
+    # Shape from shading: on the levels where the sun is free, each alternation also takes
+    # shape_steps damped Gauss-Newton steps of the head's shape_components broadest
+    # identity coefficients (the coarse fit's pose and expression held) through the
+    # normals of the first shape_samples_per_frame samples, the albedo and light re-solved
+    # inside each step, the shadows held. The coarse stage's landmark and silhouette terms
+    # are not evaluated here; a penalty of shape_change_weight (in units of one sample's
+    # residual variance) per coefficient on the change from the coarse identity stands in
+    # for them. Off by default: fit_configs/default.toml says what it did to relighting.
+    shape_steps: int = 0
+    shape_change_weight: float = 1000.0
+    shape_components: int = 40  # the leading identity components refined; 0: all
+    shape_samples_per_frame: int = 512  # the first of each frame's samples, at most
     # Frames held out (every k-th) to score the fit; 0 uses every frame for fitting.
     holdout_every: int = 10
     # Model selection (sunstage.model_selection): these options are chosen, in this order,
@@ -340,6 +352,12 @@ class PhotometricConfig:
             raise ConfigError(
                 "photometric.sun_max_alternations and settle_max_alternations must be >= 0"
             )
+        if (self.shape_steps < 0 or self.shape_change_weight <= 0 or self.shape_components < 0
+                or self.shape_samples_per_frame < 16):  # fmt: skip
+            raise ConfigError(
+                "photometric.shape_steps and shape_components must be >= 0, "
+                "shape_change_weight positive and shape_samples_per_frame >= 16"
+            )
         if self.sun_tolerance_deg <= 0 or self.settled_rtol <= 0:
             raise ConfigError("photometric.sun_tolerance_deg and settled_rtol must be positive")
         if self.sky_ridge < 0 or self.specular_prior_samples < 0 or self.specular_texel_prior < 0:
@@ -349,6 +367,8 @@ class PhotometricConfig:
             )
         if self.specular == "texel" and self.solver != "alternating":
             raise ConfigError('photometric.specular = "texel" needs solver = "alternating"')
+        if self.shape_steps and self.solver != "alternating":
+            raise ConfigError('photometric.shape_steps > 0 needs solver = "alternating"')
         if self.sky_order != 2 and self.solver != "alternating":
             raise ConfigError('photometric.sky_order = 1 needs solver = "alternating"')
         if self.displacement_resolution != "full" and self.solver != "alternating":

@@ -298,11 +298,11 @@ def _truth_metrics(scene, root: Path, frames: dict, renderer) -> dict:
 
 
 def _geometry_errors(scene, root: Path) -> dict:
-    """The coarse geometry against the truth: head rotation, surface distance, scale."""
-    from sunstage.coarse import load_coarse_params
+    """The fit's geometry against the truth: head rotation, surface distance, scale."""
     from sunstage.metrics import coarse_errors, load_truth
+    from sunstage.scene_io import load_params
 
-    params, _ = load_coarse_params(scene.directory / "coarse" / "params.npz")
+    params = load_params(scene.directory)
     return coarse_errors(scene.model, params, np.asarray(scene.frame_indices), load_truth(root))
 
 

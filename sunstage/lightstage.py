@@ -79,9 +79,8 @@ def load_fit(directory: Path) -> FitScene:
     """Return the :class:`FitScene` of a ``sunstage fit`` output directory."""
     from morphable import load_builtin
     from renderer.camera import pinhole_from_c2w_gl
-    from sunstage.coarse import load_coarse_params
     from sunstage.photometric import posed_vertices
-    from sunstage.scene_io import load_scene
+    from sunstage.scene_io import load_params, load_scene
 
     directory = Path(directory)
     if not (directory / "fit.json").exists():
@@ -93,7 +92,7 @@ def load_fit(directory: Path) -> FitScene:
         cameras_json = json.loads((directory / "cameras.json").read_text())
     except (OSError, ValueError) as error:
         raise FitError(f"{directory / 'cameras.json'}: unreadable ({error})") from None
-    params, _ = load_coarse_params(directory / "coarse" / "params.npz")
+    params = load_params(directory)
     model = load_builtin()
     frames = cameras_json["frames"]
     if len(frames) != params.frames.rotation.shape[0]:

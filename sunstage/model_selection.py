@@ -62,15 +62,19 @@ def _reduced(inputs, config: PhotometricConfig):
     search = min(config.search_samples_per_frame, 64, count)
     # The kept frames of the first `count` samples (a copy of only what the candidates use).
     samples = jax.tree.map(lambda a: a[frames], subsample(inputs.samples, count))
+    # The candidates keep the coarse shape (shape_steps = 0): a rough fit ranks the options,
+    # and a shape step costs several sun steps.
     small = dataclasses.replace(inputs, verts=inputs.verts[frames], train=inputs.train[frames],
                                 samples=samples, search=subsample(samples, search),
-                                texture_size=config.select_texture_size)  # fmt: skip
+                                texture_size=config.select_texture_size,
+                                shape=None)  # fmt: skip
     # One level, a small sun search and one sun step per alternation: the candidates share
     # everything but the option, so a rough fit ranks them.
     reduced = dataclasses.replace(
         config, select=(), solver="alternating", texture_size=config.select_texture_size,
         texture_levels=1, alternations=config.select_alternations, sun_levels=1, sun_steps=1,
         sun_max_alternations=0, settle_max_alternations=0,  # the same rounds for every candidate
+        shape_steps=0,
         sun_candidates=min(config.sun_candidates, 96),
         search_samples_per_frame=min(config.search_samples_per_frame, 64),
         displacement_steps=min(config.displacement_steps, 30),

@@ -1,8 +1,9 @@
 """Photometric fit: albedo, Blinn-Phong specular, sun and sky (and displacement) from colour.
 
-The geometry is the coarse fit's. The image model is evaluated at a fixed random set of
-skin pixels per frame (the *samples*), where everything the renderer needs per pixel (UV,
-normal, tangent frame, view direction, world point) is computed once:
+The geometry is the coarse fit's (its identity refined with ``shape_steps``, see below).
+The image model is evaluated at a fixed random set of skin pixels per frame (the
+*samples*), where everything the renderer needs per pixel (UV, normal, tangent frame, view
+direction, world point) is computed once:
 
     I = e_f [ V(l) (rho cos_l / pi + k_s (s + 2) / (2 pi) cos_h^s cos_l) E + rho / pi Irr_sky(n) ]
 
@@ -19,9 +20,12 @@ others are fixed, so the fit alternates closed-form solves (robustly weighted le
 
 and Gauss-Newton steps for the sun direction (2 unknowns, shadows held for the step). The
 direction starts from a search over a few hundred directions on a subsample, without
-shadows. Displacement, last, is fitted by Adam through the shading normals. The robust
-weights are Cauchy's (IRLS), wider while the sun is free (``sun_robust_scale``): narrow
-weights trust most the samples the current sun already explains, which held it in place.
+shadows. With ``shape_steps``, the head's identity coefficients take Gauss-Newton steps
+too while the sun is free (shape from shading, :func:`_shape_step`): the pose and
+expression stay the coarse fit's, and every sample stays on its triangle. Displacement,
+last, is fitted by Adam through the shading normals. The robust weights are Cauchy's
+(IRLS), wider while the sun is free (``sun_robust_scale``): narrow weights trust most the
+samples the current sun already explains, which held it in place.
 The texture levels coarser than the finest use only the first ``coarse_samples_per_frame``
 of each frame's samples (they are in random order): a coarse albedo and a two-parameter
 sun need far fewer, and the sun's steps there were the costliest part of a fit.
@@ -54,7 +58,10 @@ from renderer.geometry import (
     displacement_gradient,
     safe_normalize,
     uv_tangents,
+    uv_tangents_at,
+    vertex_faces,
     vertex_normals,
+    vertex_normals_at,
 )
 from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize, tile_budget, tile_count
@@ -182,11 +189,40 @@ class SceneFit(eqx.Module):
     diagnostics: dict = eqx.field(static=True)
     timings: dict = eqx.field(static=True)
     history: tuple = eqx.field(static=True)
+    # The refined identity (prior units) where the fit refined the shape; else None.
+    identity: Float[Array, " K"] | None = None
+
+
+class ShapeBasis(eqx.Module):
+    """What refining the head's identity in the photometric stage needs (shape from
+    shading, ``photometric.shape_steps``): the posed vertices at the coarse identity, the
+    identity basis, and where every sample lies on the mesh.
+
+    A frame's vertices at identity ``coarse + delta`` are ``verts + s (B delta) R^T``: the
+    head model is linear in its identity and the pose is rigid, so the pose and expression
+    of the coarse fit stay as they are. A sample keeps its triangle and barycentrics (and
+    so its UV and its pixel's colour) while the surface under it moves.
+    """
+
+    verts: Float[Array, "N V 3"]  # world vertices at the coarse identity
+    basis: Float[Array, "K V 3"]  # the identity basis times the fitted scale (model frame)
+    rotation: Float[Array, "N 3 3"]  # model to world, per frame
+    identity: Float[Array, " K"]  # the coarse fit's identity (prior units)
+    triangle: Int[Array, "N M"]
+    barycentric: Float[Array, "N M 3"]
+    camera_center: Float[Array, "N 3"]
+    faces: Int[Array, "F 3"]
+    uv_faces: Int[Array, "F 3"]
+    uvs: Float[Array, "U 2"]
+    incidence: Int[Array, "V D"]  # renderer.geometry.vertex_faces
+    uv_incidence: Int[Array, "U D"]  # the same of the UV faces
 
 
 @dataclass(frozen=True)
 class FitInputs:
-    """What the photometric fit needs besides its config: posed geometry and the samples."""
+    """What the photometric fit needs besides its config: posed geometry and the samples
+    (and, to refine the identity, its basis: None where the geometry has none, e.g. a
+    capture's true mesh)."""
 
     verts: np.ndarray  # (N, V, 3) world vertices per frame
     samples: Samples
@@ -194,6 +230,7 @@ class FitInputs:
     train: np.ndarray  # (N,) bool: frames the solves use (the rest are held out)
     texture_size: int
     regions: tuple[str, ...]
+    shape: ShapeBasis | None = None
 
 
 # ---------------------------------------------------------------------------------------
@@ -242,8 +279,7 @@ def _raster_one(verts, faces, camera, max_tiles: int):
     return fragments.triangle_id, fragments.barycentrics, fragments.overflow
 
 
-@eqx.filter_jit
-def _attributes(verts, model_faces, uv_faces, uvs, tri, bary, camera_center):
+def _attributes_of(verts, model_faces, uv_faces, uvs, tri, bary, camera_center):
     """Return one frame's per-sample attributes at triangles ``tri`` (M,), barycentrics (M, 3)."""
     normals = vertex_normals(verts, model_faces)
     dp_du, dp_dv = uv_tangents(verts, model_faces, uvs, uv_faces)
@@ -263,6 +299,9 @@ def _attributes(verts, model_faces, uv_faces, uvs, tri, bary, camera_center):
     }
 
 
+_attributes = eqx.filter_jit(_attributes_of)
+
+
 def gather_samples(
     model, verts: np.ndarray, cameras: list, images: list, masks: list, count: int, seed: int
 ) -> Samples:
@@ -272,12 +311,18 @@ def gather_samples(
     frame has no mask) and the fitted head shows a skin triangle there, so that pixels
     the coarse fit misplaces (hairline, jaw outline) do not teach the albedo the background.
     """
+    return _gather(model, verts, cameras, images, masks, count, seed)[0]
+
+
+def _gather(model, verts, cameras, images, masks, count: int, seed: int):
+    """Return ``(samples, triangle (N, M), barycentric (N, M, 3))``: :func:`gather_samples`
+    and the mesh point under every sample."""
     faces = jnp.asarray(model.faces)
     skin_triangle = triangle_mask_values(model) == MASK_SKIN
     region_of = triangle_regions(model)
     rng = np.random.default_rng(seed)
     fields = {k: [] for k in ("color", "uv", "normal", "dp_du", "dp_dv", "view", "points")}
-    region, weight = [], []
+    region, weight, triangles, barycentrics = [], [], [], []
 
     need = max(int(_tile_need(jnp.asarray(verts[i]), faces, camera))
                for i, camera in enumerate(cameras))  # fmt: skip
@@ -311,12 +356,15 @@ def gather_samples(
         fields["color"].append(np.pad(images[i][rows, cols], ((0, pad), (0, 0))))
         region.append(region_of[tri])
         weight.append(np.r_[np.ones(n), np.zeros(pad)])
+        triangles.append(tri)
+        barycentrics.append(bar)
     stacked = {k: jnp.asarray(np.stack(v), jnp.float32) for k, v in fields.items()}
-    return Samples(
+    samples = Samples(
         **stacked,
         region=jnp.asarray(np.stack(region), jnp.int32),
         weight=jnp.asarray(np.stack(weight), jnp.float32),
     )
+    return samples, np.stack(triangles), np.stack(barycentrics).astype(np.float32)
 
 
 def subsample(samples: Samples, count: int) -> Samples:
@@ -852,6 +900,143 @@ def displacement_smoothness(config: PhotometricConfig, size: int, texture_size: 
 
 
 # ---------------------------------------------------------------------------------------
+# Shape from shading
+
+
+def shaped_vertices(shape: ShapeBasis, delta: Float[Array, " K"]) -> Float[Array, "N V 3"]:
+    """Return every frame's world vertices at identity ``shape.identity + delta``."""
+    offset = jnp.tensordot(delta, shape.basis, axes=1)  # (V, 3), model frame
+    return shape.verts + jnp.einsum("vc,ndc->nvd", offset, shape.rotation)
+
+
+def _frame_geometry(shape: ShapeBasis, verts, triangle, barycentric, camera_center) -> dict:
+    """Return one frame's sample geometry (normal, tangents, points, view) on ``verts``."""
+    attrs = _attributes_of(verts, shape.faces, shape.uv_faces, shape.uvs, triangle,
+                           barycentric, camera_center)  # fmt: skip
+    del attrs["uv"]  # a sample keeps its texel
+    return attrs
+
+
+def _reshaped(samples: Samples, shape: ShapeBasis, delta) -> Samples:
+    """Return the first ``M`` samples of every frame (``M`` = ``samples``') on the head at
+    identity ``coarse + delta``."""
+    count = samples.weight.shape[1]
+    verts = shaped_vertices(shape, delta)
+    geometry = jax.lax.map(
+        lambda item: _frame_geometry(shape, *item),
+        (verts, shape.triangle[:, :count], shape.barycentric[:, :count], shape.camera_center),
+    )
+    return dataclasses.replace(samples, **geometry)
+
+
+@eqx.filter_jit
+def reshaped_samples(samples: Samples, shape: ShapeBasis, delta) -> tuple[Samples, Array]:
+    """Return ``(samples, verts (N, V, 3))`` with the geometry at identity ``coarse + delta``
+    (colours, UVs, regions and weights unchanged)."""
+    return _reshaped(samples, shape, delta), shaped_vertices(shape, delta)
+
+
+@eqx.filter_jit
+def _shape_step(samples, shape: ShapeBasis, delta, reflectance, lighting, visibility, exposure,
+                robust, damping, change_weight, solve: LinearSolve):  # fmt: skip
+    """Return ``(delta, accepted, cost_before, cost_after)`` after one damped Gauss-Newton
+    step of the identity change ``delta`` (K,), kept only if it lowers the cost.
+
+    The cost is the robust photometric residual, with the sun RGB, the sky and the albedo
+    re-solved for the shape (:func:`_project`), in units of its variance before the step,
+    plus ``change_weight |delta|^2``. Held fixed instead, the albedo had already taken up
+    the wrong head's shading, and the shape moved to match it: on a capture of our own
+    image model with the true pose, a head 1.0 off in three components went 1.2-1.9 off.
+    So the step's Jacobian is projected (variable projection) onto what the albedo
+    cannot absorb: per texel and channel, the albedo solve's response
+    (:func:`solve_albedo`, its neighbourhood prior as a constant) is subtracted from every
+    sample's derivative. The light's response, 30 unknowns against K, is left to the
+    cost's check.
+
+    The Jacobian is made frame by frame (``lax.map``): a frame's residuals depend on
+    ``delta`` through its own vertices only, and one forward pass over all frames would
+    hold K copies of every frame's mesh at once. The samples' normals and UV tangents
+    are gathered at their corners (:func:`renderer.geometry.vertex_normals_at`,
+    :func:`~renderer.geometry.uv_tangents_at`) rather than scattered over the whole mesh.
+    """
+    count = samples.weight.shape[1]
+    size = reflectance.albedo.shape[0]
+    albedo_px, k_s_px, s_px = _px(reflectance, samples)
+    gradient = sample_texture(displacement_gradient(reflectance.displacement), samples.uv)
+    per_frame = (shape.verts, shape.rotation, shape.triangle[:, :count],
+                 shape.barycentric[:, :count], shape.camera_center, samples, albedo_px, k_s_px,
+                 s_px, gradient, visibility, exposure, robust)  # fmt: skip
+
+    def frame_terms(d, item):
+        """One frame's weighted residual (M, 3) and its diffuse shading per unit albedo."""
+        (verts, rotation, triangle, barycentric, center, frame, albedo, k_s, s, grad, vis,
+         gain, weight) = item  # fmt: skip
+        moved = verts + jnp.tensordot(d, shape.basis, axes=1) @ rotation.T
+        corners = shape.faces[triangle]  # (M, 3)
+
+        def at(values):
+            return jnp.einsum("mk,mkc->mc", barycentric, values)
+
+        base = at(vertex_normals_at(moved, shape.faces, shape.incidence, corners))
+        dp_du, dp_dv = uv_tangents_at(moved, shape.faces, shape.uvs, shape.uv_faces,
+                                      shape.uv_incidence, shape.uv_faces[triangle])  # fmt: skip
+        view = safe_normalize(center[None] - at(moved[corners]))
+        # The shading normal is the tangents' cross product (displaced_normals): the base
+        # normal only picks its side.
+        normal = displaced_normals(safe_normalize(base), at(dp_du), at(dp_dv), grad)[None]
+        one = jax.tree.map(lambda a: a[None], dataclasses.replace(frame, view=view))
+        pred = render_samples(one, normal, albedo[None], lighting, k_s[None], s[None],
+                              vis[None], gain[None], solve.specular_model)[0]  # fmt: skip
+        shading = render_samples(one, normal, jnp.ones_like(albedo)[None], lighting,
+                                 jnp.zeros_like(k_s)[None], s[None], vis[None], gain[None],
+                                 solve.specular_model)[0]  # fmt: skip
+        return jnp.sqrt(weight)[:, None] * (pred - frame.color), shading
+
+    def linearised(item):
+        residual, shading = frame_terms(delta, item)
+        jac = jax.jacfwd(lambda d: frame_terms(d, item)[0])(delta)  # (M, 3, K)
+        return residual, shading, jac
+
+    residual, shading, jac = jax.lax.map(linearised, per_frame)
+    root = jnp.sqrt(robust)
+    denominator = _splat(samples.uv, shading * shading, robust, size) + solve.albedo_smoothness
+
+    def unabsorbed(x):
+        """``x`` (N, M, 3, C), weighted rows, less the part the albedo's response takes."""
+        n, m, _, c = x.shape
+        numerator = _splat(samples.uv, (shading[..., None] * x).reshape(n, m, 3 * c), root,
+                           size).reshape(size, size, 3, c)  # fmt: skip
+        ratio = (numerator / denominator[..., None]).reshape(size, size, 3 * c)
+        back = sample_texture(ratio, samples.uv).reshape(n, m, 3, c)
+        return x - root[..., None, None] * shading[..., None] * back
+
+    jac = unabsorbed(jac)
+    residual = unabsorbed(residual[..., None])[..., 0]
+
+    def cost(d):
+        moved = _reshaped(samples, shape, d)
+        normal = shading_normals(moved, reflectance.displacement)
+        refl, light = _project(moved, normal, reflectance, lighting.sun_direction, visibility,
+                               exposure, robust, solve)  # fmt: skip
+        a_px, k_px, sh_px = _px(refl, moved)
+        pred = render_samples(moved, normal, a_px, light, k_px, sh_px, visibility, exposure,
+                              solve.specular_model)  # fmt: skip
+        return jnp.sum(robust[..., None] * (pred - moved.color) ** 2)
+
+    data_before = cost(delta)
+    variance = data_before / jnp.maximum(3.0 * jnp.sum(robust), 1.0)
+    k = delta.shape[0]
+    hessian = jnp.einsum("nmck,nmcl->kl", jac, jac) / variance + change_weight * jnp.eye(k)
+    grad = jnp.einsum("nmck,nmc->k", jac, residual) / variance + change_weight * delta
+    step = -jnp.linalg.solve(hessian + damping * jnp.diag(jnp.diag(hessian)), grad)
+    before = data_before / variance + change_weight * jnp.sum(delta * delta)
+    moved = delta + step
+    after = cost(moved) / variance + change_weight * jnp.sum(moved * moved)
+    accepted = after <= before  # False for a NaN step too
+    return jnp.where(accepted, moved, delta), accepted, before, after
+
+
+# ---------------------------------------------------------------------------------------
 # The fit
 
 
@@ -1039,6 +1224,15 @@ def photometric_fit(
     previous_cost = math.inf
     cost = math.inf
     clock = {"shadows": 0.0, "linear_blocks": 0.0, "sun_steps": 0.0, "displacement": 0.0}
+    shape = inputs.shape if config.shape_steps > 0 else None
+    if shape is not None:
+        clock["shape_steps"] = 0.0
+        # The leading components only (photometric.shape_components): the basis is ordered
+        # by prior variance, the broad shape first.
+        components = config.shape_components or shape.basis.shape[0]
+        shape = dataclasses.replace(shape, basis=shape.basis[:components])
+        delta = jnp.zeros(shape.basis.shape[0])
+    shape_damping = 1e-3
     use_displacement = config.displacement and config.displacement_steps > 0
     steps_each = max(1, config.displacement_steps // config.alternations)  # finest level
     opt_state = optax.adam(config.displacement_learning_rate).init(reflectance.displacement)
@@ -1079,6 +1273,12 @@ def photometric_fit(
         # Displacement is fitted on the finest level only, after every checkpoint but the
         # last: the saved map is still zero and the base normals stand.
         shadows.budget = int(resumed["shadow_budget"])  # the same compiled shadow pass
+        if shape is not None:
+            delta = jnp.asarray(resumed["identity_delta"])
+            shape_damping = float(resumed["shape_damping"])
+            samples, verts = reshaped_samples(inputs.samples, shape, delta)
+            shadows.verts, shadows.points = verts, samples.points
+            normal = samples.normal
         visibility = timed("shadows", shadows, lighting.sun_direction)
         iteration, converged = int(resumed["iteration"]), bool(resumed["converged"])
         damping = float(resumed["damping"])
@@ -1151,6 +1351,27 @@ def photometric_fit(
                 )  # fmt: skip
                 reflectance = eqx.tree_at(lambda r: r.displacement, reflectance, d)
                 normal = shading_normals(samples, d)
+            # Shape from shading: the identity through the normals, while the sun is free
+            # (a wrong head's surfaces tilted one way pulled the sun after them).
+            if shape is not None and sun_free:
+                moved_shape = False
+                few = min(count, config.shape_samples_per_frame)
+                for _ in range(config.shape_steps):
+                    delta, accepted, _, _ = timed(
+                        "shape_steps", _shape_step, subsample(level_samples, few), shape, delta,
+                        reflectance, lighting, visibility[:, :few], exposure, robust[:, :few],
+                        jnp.asarray(shape_damping, jnp.float32), config.shape_change_weight,
+                        solve,
+                    )  # fmt: skip
+                    accepted = bool(accepted)
+                    moved_shape |= accepted
+                    shape_damping = max(shape_damping / 3, 1e-6) if accepted else shape_damping * 10
+                if moved_shape:
+                    samples, verts = timed("shape_steps", reshaped_samples, inputs.samples,
+                                           shape, delta)  # fmt: skip
+                    shadows.verts, shadows.points, shadows._last = verts, samples.points, None
+                    normal = shading_normals(samples, reflectance.displacement)
+                    level_samples = jax.tree.map(cut, samples)
             # Sun direction: Gauss-Newton steps with the shadows of the current direction.
             sun_before = lighting.sun_direction
             for _ in range(config.sun_steps if sun_free else 0):
@@ -1187,6 +1408,8 @@ def photometric_fit(
                             "seconds": time.perf_counter() - start,
                             "sun_direction": np.asarray(lighting.sun_direction).tolist(),
                             "sun_free": sun_free, "sun_step_deg": round(sun_step, 4),
+                            **({} if shape is None else
+                               {"identity_change": round(float(jnp.linalg.norm(delta)), 4)}),
                             })  # fmt: skip
             report(f"alternations at {level_size}² texels", iteration + 1, cost)
             iteration += 1
@@ -1209,16 +1432,23 @@ def photometric_fit(
                 **({} if reflectance.k_s_scale is None else {"k_s_scale": reflectance.k_s_scale}),
                 "exposure": exposure, "robust": robust, "observed": observed, "damping": damping,
                 "shadow_budget": shadows.budget,
+                **({} if shape is None else {"identity_delta": delta,
+                                             "shape_damping": shape_damping}),
                 **{f"adam_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))},
             })  # fmt: skip
     timings.update(clock)
     timings["alternations"] = time.perf_counter() - tick
+    if shape is not None:
+        inputs = dataclasses.replace(inputs, samples=samples,
+                                     verts=np.asarray(shadows.verts))  # fmt: skip
     fit = finish_fit(inputs, config, reflectance, lighting, exposure, visibility, normal,
                      robust, observed, search_costs, candidates, timings, history,
                      start, scores_only, lobe)  # fmt: skip
     if traced_options:
         named = dataclasses.replace(fit.reflectance, specular_model=config.specular_model)
         fit = dataclasses.replace(fit, reflectance=named)
+    if shape is not None:
+        fit = dataclasses.replace(fit, identity=shape.identity.at[: delta.shape[0]].add(delta))
     return fit
 
 
@@ -1552,20 +1782,42 @@ def fit_inputs(model, capture, params: CoarseParams, config: PhotometricConfig,
             f"{len(frames)}: re-run the coarse stage on this capture"
         )
     cameras = [with_focal(frame.camera(), params.camera) for frame in frames]
-    inputs = inputs_from_geometry(model, posed_vertices(model, params), cameras, frames, config)
+    inputs = inputs_from_geometry(model, posed_vertices(model, params), cameras, frames, config,
+                                  params)  # fmt: skip
     return inputs, frames, cameras
 
 
 def inputs_from_geometry(model, verts: np.ndarray, cameras: list, frames: list,
-                         config: PhotometricConfig) -> FitInputs:  # fmt: skip
-    """Return ``FitInputs`` for given per-frame world vertices ``(N, V, 3)`` and cameras."""
+                         config: PhotometricConfig,
+                         params: CoarseParams | None = None) -> FitInputs:  # fmt: skip
+    """Return ``FitInputs`` for given per-frame world vertices ``(N, V, 3)`` and cameras;
+    with the coarse ``params`` those vertices came from, the identity can be refined
+    (:class:`ShapeBasis`)."""
     images = [frame.image() for frame in frames]
     masks = [frame.mask() for frame in frames]
-    samples = gather_samples(model, verts, cameras, images, masks, config.samples_per_frame,
-                             config.seed)  # fmt: skip
+    samples, triangle, barycentric = _gather(model, verts, cameras, images, masks,
+                                             config.samples_per_frame, config.seed)  # fmt: skip
     train = np.ones(len(frames), bool)
     if config.holdout_every and len(frames) >= 2 * config.holdout_every:
         train[config.holdout_every - 1 :: config.holdout_every] = False
+    shape = None
+    if params is not None:
+        from sunstage.params import rotation_matrix
+
+        shape = ShapeBasis(
+            verts=jnp.asarray(verts, jnp.float32),
+            basis=jnp.exp(params.face.log_scale) * jnp.asarray(model.identity_basis),
+            rotation=jnp.asarray(rotation_matrix(params.frames.rotation), jnp.float32),
+            identity=jnp.asarray(params.face.identity, jnp.float32),
+            triangle=jnp.asarray(triangle, jnp.int32),
+            barycentric=jnp.asarray(barycentric),
+            camera_center=jnp.stack([jnp.asarray(c.center, jnp.float32) for c in cameras]),
+            faces=jnp.asarray(model.faces, jnp.int32),
+            uv_faces=jnp.asarray(model.uv_faces, jnp.int32),
+            uvs=jnp.asarray(model.uvs, jnp.float32),
+            incidence=jnp.asarray(vertex_faces(model.faces, model.n_vertices)),
+            uv_incidence=jnp.asarray(vertex_faces(model.uv_faces, len(model.uvs))),
+        )
     return FitInputs(
         verts=np.asarray(verts, np.float32),
         samples=samples,
@@ -1573,6 +1825,7 @@ def inputs_from_geometry(model, verts: np.ndarray, cameras: list, frames: list,
         train=train,
         texture_size=config.texture_size,
         regions=regions(model),
+        shape=shape,
     )
 
 

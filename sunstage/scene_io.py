@@ -201,6 +201,7 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
         "sun_rgb": np.asarray(fit.lighting.sun_rgb), "sky_sh": np.asarray(sky),
         "exposure": np.asarray(fit.exposure),
         **({} if refl.k_s_scale is None else {"k_s_scale": np.asarray(refl.k_s_scale)}),
+        **({} if fit.identity is None else {"identity": np.asarray(fit.identity)}),
     })  # fmt: skip
     record = {
         "format_version": 1,
@@ -225,6 +226,9 @@ def save_scene(directory: Path, fit: SceneFit, model, neutral_verts: np.ndarray,
             "k_s_scale_size": 0 if refl.k_s_scale is None else int(refl.k_s_scale.shape[0]),
         },
         "exposure": np.asarray(fit.exposure).round(5).tolist(),
+        # The head's identity: the coarse fit's, or refined by the photometric stage (shape
+        # from shading, scene.npz "identity"); the pose and expression are the coarse fit's.
+        "geometry": {"identity": "coarse" if fit.identity is None else "photometric"},
         "diagnostics": fit.diagnostics,
         "timings": fit.timings,
         "history": list(fit.history),
@@ -244,6 +248,24 @@ _SPECULAR_DESCRIPTION = {
     "beckmann": "Beckmann microfacet, Smith masking, no Fresnel: k_s D G / (4 cos_l cos_v), "
     "alpha = sqrt(2 / (s + 2))",
 }
+
+
+def load_params(directory: Path):
+    """Return the ``CoarseParams`` of a saved fit's geometry: ``coarse/params.npz`` with the
+    identity the photometric stage refined, where it did (``scene.npz`` "identity")."""
+    import equinox as eqx
+
+    from sunstage.coarse import load_coarse_params
+
+    directory = Path(directory)
+    params, _ = load_coarse_params(directory / "coarse" / "params.npz")
+    scene = directory / "scene.npz"
+    if scene.is_file():
+        with np.load(scene) as data:
+            if "identity" in data.files:
+                params = eqx.tree_at(lambda p: p.face.identity, params,
+                                     jnp.asarray(data["identity"]))  # fmt: skip
+    return params
 
 
 def load_scene(directory: Path) -> tuple[Lighting, Reflectance, np.ndarray, dict]:

@@ -70,10 +70,17 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     import json
     import time
 
+    import equinox as eqx
+
     from sunstage.coarse import geometry_flags, load_coarse_params, median_skin_iou
     from sunstage.config import to_toml
     from sunstage.model_selection import select_model
-    from sunstage.photometric import fit_inputs, neutral_vertices, photometric_fit
+    from sunstage.photometric import (
+        fit_inputs,
+        neutral_vertices,
+        photometric_fit,
+        posed_vertices,
+    )
     from sunstage.scene_io import save_scene
 
     start = time.perf_counter()
@@ -91,6 +98,8 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
         fit = photometric_fit(inputs, np.asarray(model.faces), chosen,
                               progress=progress, checkpoint=checkpoint)  # fmt: skip
     config = dataclasses.replace(config, photometric=chosen)
+    if fit.identity is not None:  # shape from shading refined the head
+        params = eqx.tree_at(lambda p: p.face.identity, params, fit.identity)
     if selection:
         selection = {k: v for k, v in selection.items() if k != "fingerprint"}
         fit = dataclasses.replace(fit, diagnostics={**fit.diagnostics,
@@ -113,7 +122,7 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     fit = dataclasses.replace(fit, timings=timings)
     save_scene(out, fit, model, neutral_vertices(model, params), config_toml=to_toml(config),
                frames=frames, coarse_params=params)  # fmt: skip
-    _previews(model, fit, inputs, frames, cameras, out / "previews.png")
+    _previews(model, fit, posed_vertices(model, params), frames, cameras, out / "previews.png")
     _report(fit, out / "report.md")
     checkpoint.unlink(missing_ok=True)
     selection_path.unlink(missing_ok=True)
@@ -135,8 +144,9 @@ def _photometric(capture, config, model, out: Path, restart: bool, console) -> i
     return 0
 
 
-def _previews(model, fit, inputs, frames, cameras, path: Path) -> None:
-    """Write observed | re-rendered pairs for a few evenly spread frames."""
+def _previews(model, fit, verts, frames, cameras, path: Path) -> None:
+    """Write observed | re-rendered pairs for a few evenly spread frames (``verts``: the
+    fitted head's ``(N, V, 3)`` world vertices)."""
     from sunstage.capture import linear_to_srgb
     from sunstage.contact_sheet import write_sheet
     from sunstage.render_fit import FitRenderer
@@ -145,9 +155,7 @@ def _previews(model, fit, inputs, frames, cameras, path: Path) -> None:
     rows = np.unique(np.linspace(0, len(frames) - 1, min(PREVIEW_FRAMES, len(frames))).round())
     tiles, labels = [], []
     for row in rows.astype(int):
-        image = renderer.lit(
-            cameras[row], inputs.verts[row], fit.lighting, float(fit.exposure[row])
-        )
+        image = renderer.lit(cameras[row], verts[row], fit.lighting, float(fit.exposure[row]))
         observed = linear_to_srgb(np.clip(frames[row].image(), 0, None))
         tiles += [observed, linear_to_srgb(np.clip(image, 0, None))]
         labels += [f"frame {frames[row].index}", "fit"]

@@ -1,5 +1,6 @@
 """Normals, UV tangent frames, displacement-mapped normals and triangle adjacency."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
@@ -10,7 +11,10 @@ from renderer.geometry import (
     safe_normalize,
     triangle_neighbors,
     uv_tangents,
+    uv_tangents_at,
+    vertex_faces,
     vertex_normals,
+    vertex_normals_at,
 )
 from renderer.interpolate import sample_texture
 
@@ -21,6 +25,49 @@ def test_vertex_normals_of_a_sphere_point_outward():
     normals = np.asarray(vertex_normals(verts, jnp.asarray(sphere.faces, jnp.int32)))
     radial = np.asarray(sphere.vertices) / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
     assert np.min(np.sum(normals * radial, axis=1)) > 0.999
+
+
+def test_gathered_vertex_normals_match_the_scattered_ones_and_their_derivatives():
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    rng = np.random.default_rng(0)
+    bumpy = sphere.vertices * (1 + 0.2 * rng.random((len(sphere.vertices), 1)))
+    verts = jnp.asarray(bumpy, jnp.float32)
+    faces = jnp.asarray(sphere.faces, jnp.int32)
+    incidence = jnp.asarray(vertex_faces(sphere.faces, len(sphere.vertices)))
+    # Every (vertex, face) incidence once: valences differ (5 and 6 on an icosphere).
+    assert int(np.sum(np.asarray(incidence) < len(sphere.faces))) == sphere.faces.size
+    ids = jnp.asarray(rng.integers(0, len(sphere.vertices), (7, 3)), jnp.int32)
+    gathered = vertex_normals_at(verts, faces, incidence, ids)
+    assert gathered.shape == (7, 3, 3)
+    np.testing.assert_allclose(gathered, vertex_normals(verts, faces)[ids], atol=1e-6)
+    tangent = jnp.asarray(rng.normal(size=bumpy.shape), jnp.float32)
+    _, d_gathered = jax.jvp(lambda v: vertex_normals_at(v, faces, incidence, ids), (verts,),
+                            (tangent,))  # fmt: skip
+    _, d_scattered = jax.jvp(lambda v: vertex_normals(v, faces)[ids], (verts,), (tangent,))
+    np.testing.assert_allclose(d_gathered, d_scattered, rtol=1e-4, atol=1e-4)
+
+
+def test_gathered_uv_tangents_match_the_scattered_ones_and_their_derivatives():
+    verts, faces, uvs = _grid()
+    rng = np.random.default_rng(1)
+    verts = verts + jnp.asarray(0.01 * rng.normal(size=verts.shape), jnp.float32)
+    incidence = jnp.asarray(vertex_faces(np.asarray(faces), uvs.shape[0]))
+    ids = jnp.asarray(rng.integers(0, uvs.shape[0], (5, 3)), jnp.int32)
+
+    def gathered(v):
+        return uv_tangents_at(v, faces, uvs, faces, incidence, ids)
+
+    def scattered(v):
+        du, dv = uv_tangents(v, faces, uvs, faces)
+        return du[ids], dv[ids]
+
+    for ours, reference in zip(gathered(verts), scattered(verts), strict=True):
+        np.testing.assert_allclose(ours, reference, rtol=1e-5, atol=1e-6)
+    tangent = jnp.asarray(rng.normal(size=verts.shape), jnp.float32)
+    _, d_ours = jax.jvp(gathered, (verts,), (tangent,))
+    _, d_reference = jax.jvp(scattered, (verts,), (tangent,))
+    for ours, reference in zip(d_ours, d_reference, strict=True):
+        np.testing.assert_allclose(ours, reference, rtol=1e-4, atol=1e-4)
 
 
 def _grid(n=9, size=0.2):
