@@ -93,3 +93,18 @@ def truth_inputs(model, capture_dir, config):
     frames = list(capture.frames)
     cameras = [frame.camera() for frame in frames]
     return photometric.inputs_from_geometry(model, verts, cameras, frames, config), truth
+
+
+def interrupt_in_the_second_level(inputs, faces, config, checkpoint):
+    """Run a checkpointed photometric fit and stop it in its second texture level (64²)."""
+    import pytest
+
+    class Stop(Exception):
+        pass
+
+    def stop(name, step, cost):
+        if step is not None and "64²" in name:
+            raise Stop
+
+    with pytest.raises(Stop):
+        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint, progress=stop)

@@ -16,7 +16,12 @@ import trimesh
 from sunstage import photometric
 from sunstage.config import ConfigError, PhotometricConfig
 from sunstage.metrics import angle_deg
-from tests.sunstage.photometric_cases import SMALL, synthetic_capture, truth_inputs
+from tests.sunstage.photometric_cases import (
+    SMALL,
+    interrupt_in_the_second_level,
+    synthetic_capture,
+    truth_inputs,
+)
 
 
 def test_recovers_sun_light_and_exposure_of_its_own_image_model(sunny, model):
@@ -82,18 +87,8 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     counts = [h["samples_per_frame"] for h in reference.history]
     assert counts[-1] == 1024 and set(counts[:-1]) == {256}, counts
 
-    class Stop(Exception):
-        pass
-
-    def stop_in_the_second_level(name, step, cost):
-        if step is not None and "64²" in name:
-            raise Stop
-
     checkpoint = tmp_path / "checkpoint.npz"
-    with pytest.raises(Stop):
-        photometric.photometric_fit(
-            inputs, faces, config, checkpoint=checkpoint, progress=stop_in_the_second_level
-        )
+    interrupt_in_the_second_level(inputs, faces, config, checkpoint)
     with np.load(checkpoint) as saved:
         assert int(saved["level"]) == 0  # the first level's work is kept
     messages = []

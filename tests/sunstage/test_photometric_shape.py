@@ -14,7 +14,7 @@ from sunstage.coarse import load_coarse_params
 from sunstage.config import ConfigError, FitConfig, PhotometricConfig, to_toml
 from sunstage.metrics import angle_deg
 from sunstage.truth_fit import write_truth_fit
-from tests.sunstage.photometric_cases import SMALL
+from tests.sunstage.photometric_cases import SMALL, interrupt_in_the_second_level
 
 # The first components moved off the truth: broad changes of the head's shape.
 WRONG = np.array([1.0, -1.0, 1.0], np.float32)
@@ -74,17 +74,8 @@ def test_shape_from_shading_moves_a_wrong_head_toward_the_true_one_and_resumes(
     changes = [h["identity_change"] for h in fit.history]
     assert changes[0] > 0 and changes[-1] == changes[-2]  # the shape is fixed past level 0
 
-    class Stop(Exception):
-        pass
-
-    def stop_in_the_second_level(name, step, cost):
-        if step is not None and "64²" in name:
-            raise Stop
-
     checkpoint = tmp_path / "checkpoint.npz"
-    with pytest.raises(Stop):
-        photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint,
-                                    progress=stop_in_the_second_level)  # fmt: skip
+    interrupt_in_the_second_level(inputs, faces, config, checkpoint)
     resumed = photometric.photometric_fit(inputs, faces, config, checkpoint=checkpoint)
     np.testing.assert_allclose(resumed.identity, fit.identity, atol=1e-5)
     np.testing.assert_allclose(resumed.lighting.sun_direction, fit.lighting.sun_direction,
