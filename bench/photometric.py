@@ -11,15 +11,26 @@ then scores the saved fit with ``sunstage evaluate`` (``sunstage/evaluate.py`` s
 - mean normal angular error on skin pixels against the true per-pixel normals;
 - scale-invariant albedo RMSE on the model's skin texels (observed or not).
 
-Writes ``photometric.json`` and ``photometric.png`` (cost against time, by texture level).
+The same figures are scored on the capture's true scene rendered by our renderer
+(``sunstage.truth_fit``: the true head, pose, reflectance and light, with what the fit's
+model cannot hold dropped), so that each target stands beside what the image model reaches
+with every estimate exact: a target the true scene misses is out of any fit's reach without
+a better image model (interreflection, the sky's occlusion, the Mitsuba BSDF's
+shadowing-masking), not a matter of the solvers.
+
+Writes ``photometric.json`` (``criteria``: each target, the fit's figure, the true scene's,
+and whether each meets it) and ``photometric.png`` (cost against time, by texture level).
 """
 
 from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 
 import numpy as np
+
+RUNS = "photometric_runs"  # the true scene, written as a fit, kept between runs
 
 TARGETS = {
     "sun_error_deg": 2.0,
@@ -29,6 +40,8 @@ TARGETS = {
     "normal_error_deg": 12.0,
     "albedo_si_rmse": 0.05,
 }
+# Figures where less is better; the others (PSNRs) are targets to reach or exceed.
+LOWER_IS_BETTER = ("sun_error_deg", "normal_error_deg", "albedo_si_rmse")
 
 
 def hdri_scores_by_map(transforms: dict, frames: list[dict]) -> dict[str, float]:
@@ -71,11 +84,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     record = json.loads((fit_dir / "fit.json").read_text())
     metrics = evaluated(fit_dir, capture_dir)
     groups = metrics["groups"]
-
-    def group_mean(names: tuple[str, ...], key: str) -> float | None:
-        rows = [f[key] for f in metrics["frames"] if f["group"] in names]
-        return round(float(np.mean(rows)), 3) if rows else None
-
+    figures = target_figures(metrics)
+    truth = target_figures(evaluated(true_scene(capture_dir, out_dir / RUNS), capture_dir))
     diagnostics = record["diagnostics"]
     result = {
         "benchmark": "photometric",
@@ -89,10 +99,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "flags": diagnostics["flags"],
         "train_psnr": metrics["train"]["psnr"],
         "train_frames_scored": metrics["train"]["n_frames"],
-        "relight_sun_psnr": group_mean(("olat", "sun"), "psnr"),
-        "relight_sun_psnr_aligned": group_mean(("olat", "sun"), "psnr_aligned"),
-        "relight_hdri_psnr": group_mean(("hdri",), "psnr"),
-        "relight_hdri_psnr_aligned": group_mean(("hdri",), "psnr_aligned"),
+        "relight_sun_psnr": _group_mean(metrics, ("olat", "sun"), "psnr"),
+        "relight_sun_psnr_aligned": figures["relight_sun_psnr_aligned"],
+        "relight_hdri_psnr": _group_mean(metrics, ("hdri",), "psnr"),
+        "relight_hdri_psnr_aligned": figures["relight_hdri_psnr_aligned"],
         "relight_hdri_psnr_aligned_by_map": hdri_scores_by_map(
             json.loads((capture_dir / "transforms.json").read_text()), metrics["frames"]
         ),
@@ -103,6 +113,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "geometry": metrics["geometry"],
         "sample_psnr": {k: v for k, v in diagnostics.items() if k.endswith("_psnr")},
         "targets": TARGETS,
+        "criteria": criteria(figures, truth),
         "history": record["history"],
     }
     fit_history = record["history"]
@@ -122,3 +133,75 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     write_bytes_from_figure(out_dir / "photometric.png", figure)
     plt.close(figure)
     return result
+
+
+def _group_mean(metrics: dict, names: tuple[str, ...], key: str) -> float | None:
+    rows = [frame[key] for frame in metrics["frames"] if frame["group"] in names]
+    return round(float(np.mean(rows)), 3) if rows else None
+
+
+def target_figures(metrics: dict) -> dict:
+    """Return the figures of :data:`TARGETS` from ``sunstage evaluate``'s metrics."""
+    return {
+        "sun_error_deg": metrics["sun_error_deg"],
+        "train_psnr": metrics["train"]["psnr"],
+        "relight_sun_psnr_aligned": _group_mean(metrics, ("olat", "sun"), "psnr_aligned"),
+        "relight_hdri_psnr_aligned": _group_mean(metrics, ("hdri",), "psnr_aligned"),
+        "normal_error_deg": metrics.get("normal_error_deg"),
+        "albedo_si_rmse": metrics["albedo_si_rmse"],
+    }
+
+
+def meets(key: str, value: float | None) -> bool | None:
+    """Whether ``value`` meets the target of ``key`` (None when there is no value)."""
+    if value is None:
+        return None
+    return value <= TARGETS[key] if key in LOWER_IS_BETTER else value >= TARGETS[key]
+
+
+def criteria(fit: dict, truth: dict) -> dict:
+    """Return, per target, the target, the fit's and the true scene's figures and whether
+    each meets it."""
+    return {
+        key: {"target": target, "fit": fit[key], "fit_meets": meets(key, fit[key]),
+              "true_scene": truth[key], "true_scene_meets": meets(key, truth[key])}
+        for key, target in TARGETS.items()
+    }  # fmt: skip
+
+
+def true_scene(capture: pathlib.Path, work: pathlib.Path) -> pathlib.Path:
+    """Return the folder of ``capture``'s true scene written as a fit (remade when the
+    capture was rendered again since)."""
+    from bench.captures import locked, older_than_capture
+    from sunstage.truth_fit import write_truth_fit
+
+    scene_dir = pathlib.Path(work) / "true_scene"
+    with locked(scene_dir):
+        if older_than_capture(scene_dir / "fit.json", capture):
+            shutil.rmtree(scene_dir, ignore_errors=True)
+            write_truth_fit(capture, scene_dir)
+    return scene_dir
+
+
+def table(result: dict) -> str:
+    """Return the Markdown table of the targets against the fit and the true scene."""
+    lines = [
+        "| figure | target | fit | met | true scene, our renderer | reachable |",
+        "|---|---|---|---|---|---|",
+    ]
+    # In the targets' order (a result read back from JSON has its keys sorted).
+    for key in sorted(result["criteria"], key=list(TARGETS).index):
+        row = result["criteria"][key]
+        sign = "≤" if key in LOWER_IS_BETTER else "≥"
+        cells = [_cell(row[name]) for name in ("fit", "fit_meets", "true_scene",
+                                              "true_scene_meets")]  # fmt: skip
+        lines.append(f"| `{key}` | {sign} {row['target']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return f"{value:.3f}" if abs(value) < 1 else f"{value:.2f}"

@@ -142,8 +142,20 @@ def _presets(result: dict) -> list[str]:
     return lines
 
 
+def _photometric(result: dict) -> list[str]:
+    lines = []
+    if "criteria" in result:  # results written before the true scene was scored have none
+        from bench.photometric import table
+
+        lines += [*table(result).splitlines(), ""]
+    lines += ["| figure | value |", "|---|---|"]
+    rest = {k: v for k, v in result.items() if k not in ("quick", "criteria")}
+    return lines + [f"| `{k}` | {v} |" for k, v in _scalars(rest)]
+
+
 SPECIAL = {
     "speed_accuracy": _speed_accuracy,
+    "photometric": _photometric,
     "ablations": _ablations,
     "stability": _stability,
     "ceilings": _ceilings,

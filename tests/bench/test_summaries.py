@@ -1,5 +1,7 @@
 """The benchmarks' summaries: stability rates, the ablation table, the report page."""
 
+import json
+
 from bench import ablations, ceilings, photometric, report, stability
 
 
@@ -105,3 +107,26 @@ def test_ceilings_average_each_scene_and_split_the_gap():
     assert "| photometric stage on the true geometry | 27.50 | 27.50 |" in text
     assert "| the coarse geometry (true geometry − fit) | +0.50 | +2.50 |" in text
     assert text.count("–") == 3  # albedo for the three scenes
+
+
+def test_the_criteria_say_which_targets_the_fit_and_the_true_scene_meet(tmp_path):
+    fit = {
+        "sun_error_deg": 1.5,
+        "train_psnr": 31.0,
+        "relight_sun_psnr_aligned": 26.2,
+        "relight_hdri_psnr_aligned": 28.5,
+        "normal_error_deg": 12.0,
+        "albedo_si_rmse": None,
+    }
+    truth = {**fit, "sun_error_deg": 0.0, "relight_sun_psnr_aligned": 29.4}
+    rows = photometric.criteria(fit, truth)
+    assert rows["sun_error_deg"]["fit_meets"] and rows["sun_error_deg"]["true_scene_meets"]
+    assert not rows["train_psnr"]["fit_meets"]  # 31 < 33: a PSNR must reach its target
+    assert not rows["relight_sun_psnr_aligned"]["true_scene_meets"]  # 29.4 < 30
+    assert rows["relight_hdri_psnr_aligned"]["fit_meets"]
+    assert rows["normal_error_deg"]["fit_meets"]  # at the bound: met
+    assert rows["albedo_si_rmse"]["fit_meets"] is None
+    (tmp_path / "photometric.json").write_text(json.dumps({"criteria": rows, "seconds": {}}))
+    text = (report.write_report(tmp_path)).read_text()
+    assert "| `relight_sun_psnr_aligned` | ≥ 30.0 | 26.20 | no | 29.40 | no |" in text
+    assert "| `sun_error_deg` | ≤ 2.0 | 1.50 | yes | 0.000 | yes |" in text
