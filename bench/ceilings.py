@@ -78,12 +78,9 @@ def _true_scenes(capture, scene_dir, geometry_dir, config: str, quick: bool) -> 
     """Write the true scene as a fit, and fit the photometric stage (``config``) on its
     geometry (in this process when ``quick``)."""
     from bench.captures import older_than_capture
-    from bench.fits import run_fit
-    from sunstage.truth_fit import write_truth_fit
+    from bench.fits import run_fit, true_scene_fit
 
-    if older_than_capture(scene_dir / "fit.json", capture):
-        shutil.rmtree(scene_dir, ignore_errors=True)
-        write_truth_fit(capture, scene_dir)
+    true_scene_fit(capture, scene_dir)
     if older_than_capture(geometry_dir / "run.json", capture):
         shutil.rmtree(geometry_dir, ignore_errors=True)
         (geometry_dir / "coarse").mkdir(parents=True)

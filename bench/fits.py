@@ -139,3 +139,18 @@ def evaluated(fit_dir: pathlib.Path, capture: pathlib.Path) -> dict:
         ):
             return json.loads(scored.read_text())
         return evaluate(fit_dir, capture, fit_dir / "evaluation")
+
+
+def true_scene_fit(capture: pathlib.Path, scene_dir: pathlib.Path) -> pathlib.Path:
+    """Return ``scene_dir`` holding ``capture``'s true scene written as a fit
+    (``sunstage.truth_fit``), written again when the capture was rendered since."""
+    import shutil
+
+    from sunstage.truth_fit import write_truth_fit
+
+    scene_dir = pathlib.Path(scene_dir)
+    with locked(scene_dir):
+        if older_than_capture(scene_dir / "fit.json", capture):
+            shutil.rmtree(scene_dir, ignore_errors=True)
+            write_truth_fit(capture, scene_dir)
+    return scene_dir

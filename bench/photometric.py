@@ -15,8 +15,9 @@ The same figures are scored on the capture's true scene rendered by our renderer
 (``sunstage.truth_fit``: the true head, pose, reflectance and light, with what the fit's
 model cannot hold dropped), so that each target stands beside what the image model reaches
 with every estimate exact: a target the true scene misses is out of any fit's reach without
-a better image model (interreflection, the sky's occlusion, the Mitsuba BSDF's
-shadowing-masking), not a matter of the solvers.
+a better image model, not a matter of the solvers (on a nominal capture the largest part
+missing was the sky's specular sheen, which the SH9 sky does not reflect; interreflection
+was worth 0.1 dB: README, Benchmarks).
 
 Writes ``photometric.json`` (``criteria``: each target, the fit's figure, the true scene's,
 and whether each meets it) and ``photometric.png`` (cost against time, by texture level).
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import shutil
 
 import numpy as np
 
@@ -73,7 +73,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     import matplotlib.pyplot as plt
 
     from bench.coarse import _capture
-    from bench.fits import evaluated, run_record
+    from bench.fits import evaluated, run_record, true_scene_fit
     from bench.speed_accuracy import default_fit
     from sunstage.io import write_bytes_from_figure, write_json
 
@@ -85,7 +85,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     metrics = evaluated(fit_dir, capture_dir)
     groups = metrics["groups"]
     figures = target_figures(metrics)
-    truth = target_figures(evaluated(true_scene(capture_dir, out_dir / RUNS), capture_dir))
+    scene_dir = true_scene_fit(capture_dir, out_dir / RUNS / "true_scene")
+    truth = target_figures(evaluated(scene_dir, capture_dir))
     diagnostics = record["diagnostics"]
     result = {
         "benchmark": "photometric",
@@ -167,20 +168,6 @@ def criteria(fit: dict, truth: dict) -> dict:
               "true_scene": truth[key], "true_scene_meets": meets(key, truth[key])}
         for key, target in TARGETS.items()
     }  # fmt: skip
-
-
-def true_scene(capture: pathlib.Path, work: pathlib.Path) -> pathlib.Path:
-    """Return the folder of ``capture``'s true scene written as a fit (remade when the
-    capture was rendered again since)."""
-    from bench.captures import locked, older_than_capture
-    from sunstage.truth_fit import write_truth_fit
-
-    scene_dir = pathlib.Path(work) / "true_scene"
-    with locked(scene_dir):
-        if older_than_capture(scene_dir / "fit.json", capture):
-            shutil.rmtree(scene_dir, ignore_errors=True)
-            write_truth_fit(capture, scene_dir)
-    return scene_dir
 
 
 def table(result: dict) -> str:
