@@ -884,6 +884,10 @@ def _free_vectors(mask: CoarseParams, params: CoarseParams):
     return _flat_frames(ones.frames), _flat_shared(ones.face, ones.camera)
 
 
+# The least damping a step is retried at once rejected: enough to shorten it measurably.
+_REJECTED_DAMPING_MIN = 1e-2
+
+
 def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseConfig,
               scale_centre, masks: MaskObservations | None = None,
               max_steps: int | None = None, on_step=None, patience: int = 0):  # fmt: skip
@@ -952,7 +956,10 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
             converged = True
             break
         if not accepted:
-            damping *= 4.0
+            # From the floor a rejected step's retries at 4x, 16x, 64x the damping are the
+            # same step to float32 noise, which then decided acceptance by chance (on six
+            # test frames three such retries ended a pass at cost 749 that went on to 681).
+            damping = max(damping * 4.0, _REJECTED_DAMPING_MIN)
             rejected += 1
             if damping > 1e8 or rejected == patience:
                 converged = True  # no step lowers the cost: a (local) minimum

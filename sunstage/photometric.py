@@ -573,11 +573,14 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
     """Return ``(k_s (R,), shininess (R,))``: for each exponent on ``grid`` the least-squares
     ``k_s >= 0`` per region (or one for all), keeping the exponent with the lowest cost.
 
-    Each region's ``k_s`` is pulled toward the all-regions value at the same exponent by a
-    prior weighing as much as ``prior_samples`` samples of average lobe energy (a ridge:
-    ``k = (num + w k_all) / (den + w)``), and its cost counts the prior too. A region with
-    few samples then stays near the pooled value, and one with none takes it.
-    ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
+    The prior is ``prior_samples`` pseudo-samples of the pooled data in every region: at
+    each exponent they add ``w k_all`` to a region's ``num`` and ``w`` to its ``den``
+    (``k = (num + w k_all) / (den + w)``), and their own cost, ``-w k_all^2``, to its cost.
+    A region with few samples then stays near the pooled ``k_s`` and, where its samples
+    cannot tell two exponents apart, takes the one the pooled data prefers; one with none
+    takes both. (Without that last term float noise broke a region's near-tie between
+    exponents: a traced and a static fit of the same options ended one region at 16 and
+    at 4.) ``per_region``: a Python bool, or a traced one (model selection's candidates)."""
     sun, residual = _specular_target(samples, normal, albedo_px, lighting, visibility, exposure)
     # One group per region either way (so that a traced per_region needs no second
     # program); "global" puts every sample in the first, and the others stay empty.
@@ -598,10 +601,11 @@ def solve_specular(samples, normal, albedo_px, lighting, visibility, exposure, r
         )
         pooled = jnp.maximum(jnp.sum(num) / jnp.maximum(jnp.sum(den), 1e-12), 0.0)
         weight = prior_samples * jnp.sum(den) / jnp.maximum(jnp.sum(robust), 1e-12)
-        k = jnp.maximum((num + weight * pooled) / jnp.maximum(den + weight, 1e-12), 0.0)
-        # Cost change from adding k * basis, plus the prior's w (k - k_all)^2 (the rest is
-        # common to every exponent).
-        cost = k * k * den - 2.0 * k * num + weight * (k - pooled) ** 2
+        num, den = num + weight * pooled, den + weight
+        k = jnp.maximum(num / jnp.maximum(den, 1e-12), 0.0)
+        # Cost change from adding k * basis to the samples and the pseudo-samples (the rest
+        # is common to every exponent).
+        cost = k * k * den - 2.0 * k * num
         better = cost < best_cost
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, k, best_k)
