@@ -220,9 +220,11 @@ def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):
         # Without the head-position prior: on these six frames it keeps a slow descent
         # going (each step lowers the cost), so whether a pass meets two rejections in a
         # row before its 30 steps varied between runs, and the rule would go untested.
-        # 40 steps: where the descent ends varies with the environment too (on this
-        # session's machine the first rejection came at step 31 under pytest and 27 in a
-        # plain script; the last session's CI had it before 30).
+        # 40 steps: where the descent ends varied with the environment too (the first
+        # rejection came at step 27, 30 or 31 on different machines), while a rejected
+        # step's retries started from a damping of 1e-9: they were the same step to float
+        # noise, and three of them ended the patient pass at cost 749 where the fixed one
+        # went on to 681. Retried from at least 1e-2, both end at 683 (2026-12-21).
         config = CoarseConfig(mask_steps=40, mask_patience=patience, head_sway_m=0.0)
         return coarse_fit(model, observations, config, masks=masks, progress=progress), accepted
 
