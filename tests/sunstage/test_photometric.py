@@ -251,22 +251,21 @@ def test_the_albedo_prior_averages_each_texels_neighbours_inside_the_map(size):
     np.testing.assert_allclose(mean, total / count[..., None], rtol=1e-6)
 
 
-def test_a_region_with_few_samples_keeps_near_the_pooled_specular():
-    """Two regions with thousands of samples of k_s 0.03 and one with four samples far from
-    the highlight, a little brighter than the diffuse: alone, least squares explains them
-    with a k_s hundreds of times too large (the neck's 53 on one capture); the prior keeps
-    it near the pooled value and leaves the well-seen regions as they were."""
+def _specular_case(counts, brighter_last=0.0):
+    """Return ``(samples, lighting)``: regions of ``counts`` samples of k_s 0.03 at exponent
+    32 under a sun above, with noise; the last region's views along the light, far from
+    the highlight, and ``brighter_last`` added to its colour."""
     import jax.numpy as jnp
 
     rng = np.random.default_rng(0)
-    counts = (3000, 3000, 4)
     count = sum(counts)
     normal = np.tile([0.0, 0.0, 1.0], (1, count, 1)).astype(np.float32)
     light = np.asarray([0.0, 0.6, 0.8], np.float32)
     # Views spread around the mirror direction, so the lobe's value varies per sample.
     view = rng.normal([0.0, -0.6, 0.8], 0.25, (1, count, 3)).astype(np.float32)
-    region = np.repeat(np.arange(3), counts)[None].astype(np.int32)
-    view[region == 2] = light  # the half vector 37 degrees off the normal: a faint lobe
+    last = len(counts) - 1
+    region = np.repeat(np.arange(len(counts)), counts)[None].astype(np.int32)
+    view[region == last] = light  # the half vector 37 degrees off the normal: a faint lobe
     view /= np.linalg.norm(view, axis=-1, keepdims=True)
     zeros = np.zeros((1, count, 3), np.float32)
     samples = photometric.Samples(
@@ -278,19 +277,50 @@ def test_a_region_with_few_samples_keeps_near_the_pooled_specular():
     lighting = photometric.Lighting(jnp.asarray(light), jnp.ones(3), jnp.zeros((9, 3)))
     _, lobe = photometric._sun_terms(samples, samples.normal, lighting.sun_direction,
                                      jnp.full((1, count), 32.0))  # fmt: skip
-    noise = rng.normal(0, 0.02, (1, count, 3)) + np.where(region == 2, 0.05, 0.0)[..., None]
+    noise = (
+        rng.normal(0, 0.02, (1, count, 3)) + np.where(region == last, brighter_last, 0.0)[..., None]
+    )
     color = jnp.asarray(0.03 * np.asarray(lobe)[..., None] + noise, jnp.float32)
-    samples = dataclasses.replace(samples, color=color)
-    albedo = jnp.zeros((1, count, 3))
-    args = (samples, samples.normal, albedo, lighting, jnp.ones((1, count)), jnp.ones(1),
-            jnp.ones((1, count)), 3, (32.0,), True)  # fmt: skip
-    alone, _ = photometric.solve_specular(*args, prior_samples=0.0)
-    held, _ = photometric.solve_specular(*args, prior_samples=200.0)
-    alone, held = np.asarray(alone), np.asarray(held)
+    return dataclasses.replace(samples, color=color), lighting
+
+
+def _solve_specular(samples, lighting, n_regions, grid, robust, prior_samples):
+    import jax.numpy as jnp
+
+    count = samples.weight.shape[1]
+    k_s, shininess = photometric.solve_specular(
+        samples, samples.normal, jnp.zeros((1, count, 3)), lighting, jnp.ones((1, count)),
+        jnp.ones(1), jnp.asarray(robust), n_regions, grid, True, prior_samples=prior_samples,
+    )  # fmt: skip
+    return np.asarray(k_s), np.asarray(shininess)
+
+
+def test_a_region_with_few_samples_keeps_near_the_pooled_specular():
+    """Two regions with thousands of samples of k_s 0.03 and one with four samples far from
+    the highlight, a little brighter than the diffuse: alone, least squares explains them
+    with a k_s hundreds of times too large (the neck's 53 on one capture); the prior keeps
+    it near the pooled value and leaves the well-seen regions as they were."""
+    samples, lighting = _specular_case((3000, 3000, 4), brighter_last=0.05)
+    robust = np.ones((1, 6004), np.float32)
+    alone, _ = _solve_specular(samples, lighting, 3, (32.0,), robust, prior_samples=0.0)
+    held, _ = _solve_specular(samples, lighting, 3, (32.0,), robust, prior_samples=200.0)
     assert alone[2] > 100 * alone[0]
     assert abs(held[2] - held[0]) < 0.2 * alone[2] and held[2] < 3 * held[0]
     np.testing.assert_allclose(held[:2], alone[:2], rtol=0.05)
     np.testing.assert_allclose(held[:2], 0.03, rtol=0.1)
+
+
+def test_a_region_no_sample_tells_apart_takes_the_pooled_exponent():
+    """A region without samples has no cost of its own at any exponent: the prior's
+    pseudo-samples choose, and they choose as the pooled data does (k_s 0.03 at 32 here),
+    not the grid's first exponent (what it took when their cost was left out)."""
+    samples, lighting = _specular_case((3000, 3000, 50))
+    robust = np.ones((1, 6050), np.float32)
+    robust[0, 6000:] = 0.0  # the third region's samples weigh nothing
+    k_s, shininess = _solve_specular(samples, lighting, 3, (8.0, 32.0, 128.0), robust,
+                                     prior_samples=20.0)  # fmt: skip
+    np.testing.assert_array_equal(shininess, [32.0, 32.0, 32.0])
+    np.testing.assert_allclose(k_s[2], 0.03, rtol=0.1)
 
 
 def test_the_wider_robust_scale_holds_while_the_sun_is_free():
