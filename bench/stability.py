@@ -40,6 +40,7 @@ import sys
 import numpy as np
 
 from bench.captures import older_than_capture
+from sunstage.xla_flags import CACHE_VARIABLE
 
 CONFIG = "default"
 SIZE, FRAMES = 128, 48
@@ -82,6 +83,10 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
     ],
 }
 NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
+# A full sweep fits this many captures at a time, each in a process of its own: one fit
+# leaves much of this machine's two cores idle (a quick run's fits took 24:28 in one lane
+# and 14:55 in two).
+PARALLEL_FITS = 2
 # Quick (a smoke test of the sweep, minutes): the nominal capture, overcast and a 45° turn.
 QUICK_LEVELS = {"sun_to_sky": (0, 2), "rotation": (2,)}
 QUICK_SEEDS = dict(nominal_seeds=(0,), seeds=(0,))
@@ -177,16 +182,18 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
 
     out_dir = pathlib.Path(out_dir)
     work = out_dir / ("stability_runs_quick" if quick else "stability_runs")
-    rows = []
+    runs = []
     for condition, levels in LEVELS.items():
         picked = [levels[i] for i in QUICK_LEVELS.get(condition, ())] if quick else levels
         for label, overrides, perturbation in picked:
             nominal = not overrides and not perturbation
             seeds = ((QUICK_SEEDS["nominal_seeds"] if nominal else QUICK_SEEDS["seeds"])
                      if quick else (NOMINAL_SEEDS if nominal else SEEDS))  # fmt: skip
-            for seed in seeds:
-                rows.append(_one(work, condition, label, overrides, perturbation, seed,
-                                 nominal, quick))  # fmt: skip
+            runs += [(condition, label, overrides, perturbation, seed, nominal) for seed in seeds]
+    if not quick:  # every capture first (Mitsuba uses every core), then the fits side by side
+        planned = [_planned(work, o, p, seed, quick) for _, _, o, p, seed, _ in runs]
+        _fit_ahead(work, planned, PARALLEL_FITS)
+    rows = [_one(work, *run, quick) for run in runs]
     summary = _summary(rows)
     result = {
         "benchmark": "stability",
@@ -202,10 +209,8 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     return result
 
 
-def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
-    from bench.fits import evaluated, run_fit, run_record
-    from bench.speed_accuracy import default_fit
-
+def _planned(work, overrides, perturbation, seed, quick):
+    """Return ``(capture, fit folder, launcher)`` of one run, its capture made if need be."""
     # A nominal run is the same capture in every condition: fitted once.
     capture = _capture(work, overrides, seed, quick)
     name = capture.name
@@ -218,12 +223,42 @@ def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
         degrees = perturbation["initial_rotation_deg"]
         fit_dir = work / "fits" / f"{name}_start{degrees}"
         launcher = ("bench.stability", str(degrees), str(seed))
+    return capture, fit_dir, launcher
+
+
+def _fit(work, capture, fit_dir, launcher, quick):
+    from bench.fits import run_fit
+
+    if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or stale
+        shutil.rmtree(fit_dir, ignore_errors=True)
+    # A full sweep's fits share a compilation cache (its figures are success and flags,
+    # not times): a fit then compiles only the programs no earlier fit of the sweep did.
+    env = None if quick else {CACHE_VARIABLE: str(work / "compile_cache")}
+    run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, env=env,
+            in_process=quick)  # fmt: skip
+
+
+def _fit_ahead(work, planned: list[tuple], jobs: int) -> None:
+    """Fit the full sweep's runs ``jobs`` at a time (each in a process of its own)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    unique = {str(fit_dir): (capture, fit_dir, launcher) for capture, fit_dir, launcher in planned}
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(_fit, work, *run, False) for run in unique.values()]
+        for future in futures:
+            future.result()  # a failed fit stops the sweep, with its error
+
+
+def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
+    from bench.fits import evaluated, run_record
+    from bench.speed_accuracy import default_fit
+
+    capture, fit_dir, launcher = _planned(work, overrides, perturbation, seed, quick)
+    name = capture.name
     if quick and nominal and seed == 0 and CONFIG == "default":  # the shared quick fit
         fit_dir = default_fit(work.parent, quick)
     else:
-        if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or stale
-            shutil.rmtree(fit_dir, ignore_errors=True)
-        run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, in_process=quick)
+        _fit(work, capture, fit_dir, launcher, quick)
     wall = run_record(fit_dir)["wall_s"]
     metrics = evaluated(fit_dir, capture)  # a nominal fit is met again in every condition
     diagnostics = json.loads((fit_dir / "fit.json").read_text())["diagnostics"]

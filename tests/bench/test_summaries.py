@@ -130,3 +130,41 @@ def test_the_criteria_say_which_targets_the_fit_and_the_true_scene_meet(tmp_path
     text = (report.write_report(tmp_path)).read_text()
     assert "| `relight_sun_psnr_aligned` | ≥ 30.0 | 26.20 | no | 29.40 | no |" in text
     assert "| `sun_error_deg` | ≤ 2.0 | 1.50 | yes | 0.000 | yes |" in text
+
+
+def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(
+    tmp_path, monkeypatch
+):
+    import threading
+    import time
+
+    import pytest
+
+    from bench import fits
+
+    running, most, calls = [0], [0], []
+    lock = threading.Lock()
+
+    def fake_fit(capture, out, config, *extra, launcher, env, in_process):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+            calls.append((out.name, env, in_process))
+        time.sleep(0.2)
+        with lock:
+            running[0] -= 1
+        if out.name == "broken":
+            raise RuntimeError("sunstage fit failed")
+
+    monkeypatch.setattr(fits, "run_fit", fake_fit)
+    capture = tmp_path / "capture"
+    capture.mkdir()
+    work = tmp_path / "stability_runs"
+    planned = [(capture, work / "fits" / name, ("sunstage.cli",)) for name in "abca"]
+    stability._fit_ahead(work, planned, jobs=2)
+    assert sorted(name for name, _, _ in calls) == ["a", "b", "c"]  # "a" twice: once
+    assert most[0] == 2
+    cache = {stability.CACHE_VARIABLE: str(work / "compile_cache")}
+    assert all(env == cache and not in_process for _, env, in_process in calls)
+    with pytest.raises(RuntimeError, match="failed"):
+        stability._fit_ahead(work, [(capture, work / "fits" / "broken", ("x",))], jobs=2)
