@@ -90,8 +90,8 @@ def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib
     return path
 
 
-def _cache_env(work: pathlib.Path, quick: bool) -> dict | None:
-    """Return the environment that points a full run's fits at this benchmark's own
+def fit_cache_env(work: pathlib.Path, quick: bool) -> dict | None:
+    """Return the environment that points a full run's fits at a benchmark's own
     compilation cache, ``work/compile_cache``; None in a quick run, whose fits run in the
     benchmark's process and use its cache."""
     from sunstage.xla_flags import CACHE_VARIABLE
@@ -112,7 +112,7 @@ def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
 
     capture = _capture(quick, out_dir)
     work = pathlib.Path(out_dir) / RUNS
-    fit_dir, env = work / "default", _cache_env(work, quick)
+    fit_dir, env = work / "default", fit_cache_env(work, quick)
     if env and older_than_capture(fit_dir / "run.json", capture):
         shutil.rmtree(work / "compile_cache", ignore_errors=True)  # cold: compiles everything
     run_fit(capture, fit_dir, "default", "--restart", env=env, in_process=quick)
@@ -158,7 +158,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         rows[name] = _row(fit_dir, capture, truth_sun)
     # The same fit again, every program in the cache the cold one wrote.
     warm_dir = work / "default_warm"
-    run_fit(capture, warm_dir, "default", "--restart", env=_cache_env(work, quick),
+    run_fit(capture, warm_dir, "default", "--restart", env=fit_cache_env(work, quick),
             in_process=quick)  # fmt: skip
     rows["default_warm"] = _row(warm_dir, capture, truth_sun)
 

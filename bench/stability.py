@@ -40,7 +40,6 @@ import sys
 import numpy as np
 
 from bench.captures import older_than_capture
-from sunstage.xla_flags import CACHE_VARIABLE
 
 CONFIG = "default"
 SIZE, FRAMES = 128, 48
@@ -228,14 +227,14 @@ def _planned(work, overrides, perturbation, seed, quick):
 
 def _fit(work, capture, fit_dir, launcher, quick):
     from bench.fits import run_fit
+    from bench.speed_accuracy import fit_cache_env
 
     if older_than_capture(fit_dir / "run.json", capture):  # unfinished, or stale
         shutil.rmtree(fit_dir, ignore_errors=True)
     # A full sweep's fits share a compilation cache (its figures are success and flags,
     # not times): a fit then compiles only the programs no earlier fit of the sweep did.
-    env = None if quick else {CACHE_VARIABLE: str(work / "compile_cache")}
-    run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher, env=env,
-            in_process=quick)  # fmt: skip
+    run_fit(capture, fit_dir, CONFIG, "--restart", launcher=launcher,
+            env=fit_cache_env(work, quick), in_process=quick)  # fmt: skip
 
 
 def _fit_ahead(work, planned: list[tuple], jobs: int) -> None:

@@ -132,9 +132,7 @@ def test_the_criteria_say_which_targets_the_fit_and_the_true_scene_meet(tmp_path
     assert "| `sun_error_deg` | ≤ 2.0 | 1.50 | yes | 0.000 | yes |" in text
 
 
-def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(
-    tmp_path, monkeypatch
-):
+def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(tmp_path, monkeypatch):
     import threading
     import time
 
@@ -164,7 +162,9 @@ def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(
     stability._fit_ahead(work, planned, jobs=2)
     assert sorted(name for name, _, _ in calls) == ["a", "b", "c"]  # "a" twice: once
     assert most[0] == 2
-    cache = {stability.CACHE_VARIABLE: str(work / "compile_cache")}
+    from sunstage.xla_flags import CACHE_VARIABLE
+
+    cache = {CACHE_VARIABLE: str(work / "compile_cache")}
     assert all(env == cache and not in_process for _, env, in_process in calls)
     with pytest.raises(RuntimeError, match="failed"):
         stability._fit_ahead(work, [(capture, work / "fits" / "broken", ("x",))], jobs=2)
