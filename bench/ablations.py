@@ -21,6 +21,7 @@ fit (``ablation_runs/``). Writes ``ablations.json`` and the table ``ablations.md
 
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 
@@ -47,7 +48,7 @@ SIZE, FRAMES = 128, 48
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write ``ablations.json`` and ``ablations.md``."""
     from bench.captures import QUICK, quick_capture, synthesized
-    from bench.fits import evaluated, run_fit, run_record
+    from bench.fits import evaluated, run_fit, run_record, side_by_side
     from bench.speed_accuracy import default_fit
     from sunstage.io import write_json, write_text
     from sunstage.synth.generate import config_for
@@ -61,21 +62,40 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         size, frames = SIZE, FRAMES
         capture = out_dir / "captures" / f"standard-{frames}x{size}"
         synthesized(config_for("standard", frames=frames, size=size), capture)
+    # The full model first: what it selected fixes the options each ablation leaves alone.
+    fit_dirs = {"default": default_fit(out_dir, quick) if quick else work / "default"}
+    if not quick:
+        run_fit(capture, fit_dirs["default"], "default", "--restart")
+    record = json.loads((fit_dirs["default"] / "fit.json").read_text())
+    chosen = record["diagnostics"].get("model_selection", {}).get("chosen") or {}
+    to_fit = {}
+    for config in ABLATIONS:
+        if config not in NO_COUNTERPART:
+            fit_config = _with_defaults_choices(config, chosen, work)
+            # None: the full model itself on this capture, not fitted twice.
+            fit_dirs[config] = None if fit_config is None else work / config
+            if fit_config is not None:
+                to_fit[config] = fit_config
+    calls = [
+        functools.partial(
+            run_fit, capture, fit_dirs[config], str(fit_config), "--restart", in_process=quick
+        )
+        for config, fit_config in to_fit.items()
+    ]
+    if quick:  # in this process, one after the other
+        for call in calls:
+            call()
+    else:  # the table's figures are scores: its fits run side by side
+        side_by_side(calls)
     rows = {}
-    chosen = None
     for config in ("default", *ABLATIONS):
         if config in NO_COUNTERPART:
             rows[config] = None
             continue
-        fit_config = config if chosen is None else _with_defaults_choices(config, chosen, work)
-        if fit_config is None:  # the full model itself on this capture: not fitted twice
+        fit_dir = fit_dirs[config]
+        if fit_dir is None:
             rows[config] = {**rows["default"], "same_as_default": True}
             continue
-        if quick and config == "default":  # the quick capture's default fit, made once
-            fit_dir = default_fit(out_dir, quick)
-        else:
-            fit_dir = work / config
-            run_fit(capture, fit_dir, str(fit_config), "--restart", in_process=quick)
         run = run_record(fit_dir)
         wall, rss = run["wall_s"], run["peak_rss_gb"]
         metrics = evaluated(fit_dir, capture)
@@ -92,8 +112,6 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             "flags": record["diagnostics"]["flags"],
             "model_selection": record["diagnostics"].get("model_selection", {}).get("chosen"),
         }
-        if chosen is None:
-            chosen = rows["default"]["model_selection"] or {}
     result = {
         "benchmark": "ablations",
         "quick": quick,
@@ -159,7 +177,8 @@ def table(result: dict) -> str:
         + (
             "each fit's wall time less its compilation (the fits ran in one process)."
             if result.get("quick")
-            else "each fit's wall time, in a process of its own."
+            else "each fit's wall time, in a process of its own (the ablations two at a "
+            "time, side by side)."
         ),
         "",
         "| " + " | ".join(head) + " |",

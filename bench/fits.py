@@ -154,3 +154,20 @@ def true_scene_fit(capture: pathlib.Path, scene_dir: pathlib.Path) -> pathlib.Pa
             shutil.rmtree(scene_dir, ignore_errors=True)
             write_truth_fit(capture, scene_dir)
     return scene_dir
+
+
+# Fits run this many at a time where a benchmark's figures are scores, not times: one fit
+# leaves much of this machine's two cores idle (a quick run's fits took 24:28 in one lane
+# and 14:55 in two).
+SIDE_BY_SIDE = 2
+
+
+def side_by_side(calls, workers: int = SIDE_BY_SIDE) -> None:
+    """Run the zero-argument ``calls`` (each starting fits in processes of their own)
+    ``workers`` at a time; the first that raised raises here once the others are done."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(call) for call in calls]
+    for future in futures:
+        future.result()

@@ -31,6 +31,7 @@ Writes ``stability.json`` and ``stability.png``.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pathlib
@@ -40,6 +41,7 @@ import sys
 import numpy as np
 
 from bench.captures import older_than_capture
+from bench.fits import SIDE_BY_SIDE
 
 CONFIG = "default"
 SIZE, FRAMES = 128, 48
@@ -82,10 +84,6 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
     ],
 }
 NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
-# A full sweep fits this many captures at a time, each in a process of its own: one fit
-# leaves much of this machine's two cores idle (a quick run's fits took 24:28 in one lane
-# and 14:55 in two).
-PARALLEL_FITS = 2
 # Quick (a smoke test of the sweep, minutes): the nominal capture, overcast and a 45° turn.
 QUICK_LEVELS = {"sun_to_sky": (0, 2), "rotation": (2,)}
 QUICK_SEEDS = dict(nominal_seeds=(0,), seeds=(0,))
@@ -191,7 +189,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             runs += [(condition, label, overrides, perturbation, seed, nominal) for seed in seeds]
     if not quick:  # every capture first (Mitsuba uses every core), then the fits side by side
         planned = [_planned(work, o, p, seed, quick) for _, _, o, p, seed, _ in runs]
-        _fit_ahead(work, planned, PARALLEL_FITS)
+        _fit_ahead(work, planned, SIDE_BY_SIDE)
     rows = [_one(work, *run, quick) for run in runs]
     summary = _summary(rows)
     result = {
@@ -239,13 +237,10 @@ def _fit(work, capture, fit_dir, launcher, quick):
 
 def _fit_ahead(work, planned: list[tuple], jobs: int) -> None:
     """Fit the full sweep's runs ``jobs`` at a time (each in a process of its own)."""
-    from concurrent.futures import ThreadPoolExecutor
+    from bench.fits import side_by_side
 
     unique = {str(fit_dir): (capture, fit_dir, launcher) for capture, fit_dir, launcher in planned}
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_fit, work, *run, False) for run in unique.values()]
-        for future in futures:
-            future.result()  # a failed fit stops the sweep, with its error
+    side_by_side([functools.partial(_fit, work, *run, False) for run in unique.values()], jobs)
 
 
 def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):
