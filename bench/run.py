@@ -11,7 +11,9 @@ are small and spend much of their time compiling; two lanes keep both cores busy
 need the same capture or fit wait for whichever lane makes it first
 (``bench.captures.locked``); the second lane's output goes to ``bench_lane2.log``. The
 lanes' timings are therefore measured with the other lane running, and say so
-(``report.md``); the full run is one lane, as its timings are the point.
+(``report.md``); the full run is one lane, as its timings are the point, except inside the
+two benchmarks whose figures are scores, not times (``stability``, ``ablations``): their
+fits run two at a time (``bench.fits.side_by_side``).
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ Each condition changes one thing about a nominal capture (the ``standard`` prese
 
 - sun-to-sky ratio, down to the ``overcast`` preset's sky;
 - the sun's colour temperature, 2500 and 10000 K (the sky keeps its own);
-- rotation coverage, 360/90/45 degrees;
-- frame count;
+- rotation coverage, 360/180/90/45 degrees;
+- frame count, 200/48/20/8;
 - image noise (the generator's sensor noise, as a multiple of the nominal);
 - landmark noise, Gaussian, in pixels, added to the capture's landmarks;
 - a bad initialisation: each frame's PnP head pose rotated by a random angle about a random
@@ -62,10 +62,12 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
     ],
     "rotation": [
         ("360° (nominal)", {}, {}),
+        ("180°", dict(rotation_deg=180.0), {}),
         ("90°", dict(rotation_deg=90.0), {}),
         ("45°", dict(rotation_deg=45.0), {}),
     ],
     "frames": [
+        ("200", dict(frames=200), {}),
         (f"{FRAMES} (nominal)", {}, {}),
         ("20", dict(frames=20), {}),
         ("8", dict(frames=8), {}),
@@ -85,7 +87,7 @@ LEVELS: dict[str, list[tuple[str, dict, dict]]] = {
 }
 NOMINAL_SEEDS, SEEDS = (0, 1, 2, 3), (0, 1)
 # Quick (a smoke test of the sweep, minutes): the nominal capture, overcast and a 45° turn.
-QUICK_LEVELS = {"sun_to_sky": (0, 2), "rotation": (2,)}
+QUICK_LEVELS = {"sun_to_sky": ("3.3 (nominal)", "overcast"), "rotation": ("45°",)}
 QUICK_SEEDS = dict(nominal_seeds=(0,), seeds=(0,))
 # Test frames: OLAT, new suns and HDRIs (what the relighting PSNR averages); no views.
 TEST_FRAMES = dict(olat=4, other_suns=4, other_skies=4, views=0)
@@ -181,8 +183,9 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work = out_dir / ("stability_runs_quick" if quick else "stability_runs")
     runs = []
     for condition, levels in LEVELS.items():
-        picked = [levels[i] for i in QUICK_LEVELS.get(condition, ())] if quick else levels
-        for label, overrides, perturbation in picked:
+        for label, overrides, perturbation in levels:
+            if quick and label not in QUICK_LEVELS.get(condition, ()):
+                continue
             nominal = not overrides and not perturbation
             seeds = ((QUICK_SEEDS["nominal_seeds"] if nominal else QUICK_SEEDS["seeds"])
                      if quick else (NOMINAL_SEEDS if nominal else SEEDS))  # fmt: skip
