@@ -20,9 +20,9 @@ should say so: a failure counts as flagged when ``diagnostics.flags`` is not emp
 Reported per condition: success rate, flag recall (flagged failures / failures) and false
 flags (flagged successes / successes).
 
-``NOMINAL_SEEDS`` seeds of the nominal capture and ``SEEDS`` of every other level: each
-``default`` fit takes about five minutes here, so the full sweep takes about two hours
-alone. Quick: a smoke test (16 frames at 96², the nominal capture, overcast and a 45° turn,
+``NOMINAL_SEEDS`` seeds of the nominal capture and ``SEEDS`` of every other level, 30 fits:
+fitted two at a time with a shared compilation cache, the full sweep took about 65 minutes
+here, captures included (2026-12-21). Quick: a smoke test (16 frames at 96², the nominal capture, overcast and a 45° turn,
 one seed each; the captures are ``bench.captures.quick_capture``'s, the fits run in the
 benchmark's process, ``bench.fits``). Resumable: captures and finished fits are kept under
 ``stability_runs/``.
