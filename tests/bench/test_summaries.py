@@ -168,3 +168,43 @@ def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(tmp
     assert all(env == cache and not in_process for _, env, in_process in calls)
     with pytest.raises(RuntimeError, match="failed"):
         stability._fit_ahead(work, [(capture, work / "fits" / "broken", ("x",))], jobs=2)
+
+
+def test_a_full_ablation_run_fits_the_full_model_first_then_the_rest_side_by_side(
+    tmp_path, monkeypatch
+):
+    import threading
+    import time
+
+    from bench import captures, fits
+
+    order, running, most = [], [0], [0]
+    lock = threading.Lock()
+    chosen = {"specular": "region", "displacement": True, "exposure": True,
+              "sun_colour": False, "specular_model": "beckmann"}  # fmt: skip
+
+    def fake_fit(capture, out, config, *extra, in_process=False):
+        with lock:
+            order.append(out.name)
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        out.mkdir(parents=True, exist_ok=True)
+        diagnostics = {"flags": [], "model_selection": {"chosen": chosen}}
+        (out / "fit.json").write_text(json.dumps({"diagnostics": diagnostics}))
+        (out / "run.json").write_text('{"wall_s": 1.0, "peak_rss_gb": 1.0}')
+        time.sleep(0.2)  # long enough for the other worker to start
+        with lock:
+            running[0] -= 1
+
+    scores = {"psnr_aligned": 25.0, "ssim_aligned": 0.7}
+    monkeypatch.setattr(captures, "synthesized", lambda config, folder: folder)
+    monkeypatch.setattr(fits, "run_fit", fake_fit)
+    monkeypatch.setattr(fits, "evaluated", lambda fit_dir, capture: {
+        "relight": scores, "view": scores, "sun_error_deg": 1.0})  # fmt: skip
+    result = ablations.run(False, tmp_path)
+    assert order[0] == "default" and most[0] == 2
+    # Beckmann is what the full model chose: the microfacet ablation is not fitted again.
+    assert sorted(order[1:]) == sorted(set(ablations.ABLATIONS) - ablations.NO_COUNTERPART
+                                       - {"ablation_microfacet"})  # fmt: skip
+    assert result["configs"]["ablation_microfacet"]["same_as_default"]
+    assert (tmp_path / "ablations.md").is_file()
