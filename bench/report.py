@@ -114,18 +114,27 @@ def _stability(result: dict) -> list[str]:
         for level in sorted(by_condition[condition], key=order.index):
             rates = by_condition[condition][level]
             lines.append(
-                f"| {condition} | {level} | {rates['runs']} | {_number(rates['success_rate'])} | "
-                f"{_number(rates['flag_recall'])} | {_number(rates['false_flag_rate'])} |"
+                f"| {condition} | {level} | {rates['runs']} | {_rate(rates['success_rate'])} | "
+                f"{_rate(rates['flag_recall'])} | {_rate(rates['false_flag_rate'])} |"
             )
     nominal, perturbed = summary["nominal"], summary["perturbed"]
     lines += [
         "",
-        f"Nominal: success {_number(nominal['success_rate'])} of {nominal['runs']} seeds, "
-        f"flagged {_number(summary['nominal_flagged_rate'])}. Perturbed: success "
-        f"{_number(perturbed['success_rate'])}, flag recall {_number(perturbed['flag_recall'])} "
-        f"over {perturbed['failures']} failures.",
+        "Success: the fraction of runs that succeeded; flag recall: of the failures, the "
+        "fraction flagged; false flags: of the successes, the fraction flagged; a dash: none "
+        "to count.",
+        "",
+        f"Nominal: {nominal['runs']} seeds, success rate {_rate(nominal['success_rate'])}, "
+        f"flagged {_rate(summary['nominal_flagged_rate'])}. Perturbed: {perturbed['runs']} "
+        f"runs, success rate {_rate(perturbed['success_rate'])}, flag recall "
+        f"{_rate(perturbed['flag_recall'])} over {perturbed['failures']} failures, false "
+        f"flags {_rate(perturbed['false_flag_rate'])}.",
     ]
     return lines
+
+
+def _rate(value) -> str:
+    return "–" if value is None else f"{value:.3g}"
 
 
 def _presets(result: dict) -> list[str]:

@@ -22,9 +22,10 @@ flags (flagged successes / successes).
 
 ``NOMINAL_SEEDS`` seeds of the nominal capture and ``SEEDS`` of every other level, 30 fits:
 fitted two at a time with a shared compilation cache, the full sweep took about 65 minutes
-here, captures included (2026-12-21). Quick: a smoke test (16 frames at 96², the nominal capture, overcast and a 45° turn,
-one seed each; the captures are ``bench.captures.quick_capture``'s, the fits run in the
-benchmark's process, ``bench.fits``). Resumable: captures and finished fits are kept under
+here, captures included (2026-12-21). Quick: a smoke test (16 frames at 96², the nominal
+capture, overcast and a 45° turn, one seed each; the captures are
+``bench.captures.quick_capture``'s, the fits run in the benchmark's process,
+``bench.fits``). Resumable: captures and finished fits are kept under
 ``stability_runs/``.
 Writes ``stability.json`` and ``stability.png``.
 """

@@ -14,12 +14,12 @@ def _run(condition, level, seed, success, flags, nominal=False, capture="c"):
 def test_stability_rates_count_the_shared_nominal_fit_once():
     rows = [
         # The same nominal fit met in two conditions.
-        _run("rotation", "360 (nominal)", 0, True, [], nominal=True),
+        _run("rotation", "360° (nominal)", 0, True, [], nominal=True),
         _run("frames", "48 (nominal)", 0, True, [], nominal=True),
-        _run("rotation", "360 (nominal)", 1, True, ["NOT_CONVERGED"], nominal=True),
+        _run("rotation", "360° (nominal)", 1, True, ["NOT_CONVERGED"], nominal=True),
         _run("frames", "48 (nominal)", 1, True, ["NOT_CONVERGED"], nominal=True),
-        _run("rotation", "45", 0, False, ["LOW_COVERAGE"], capture="r45"),
-        _run("rotation", "45", 1, False, [], capture="r45"),
+        _run("rotation", "45°", 0, False, ["LOW_COVERAGE"], capture="r45"),
+        _run("rotation", "45°", 1, False, [], capture="r45"),
         _run("frames", "8", 0, True, [], capture="f8"),
     ]
     summary = stability._summary(rows)
@@ -29,8 +29,14 @@ def test_stability_rates_count_the_shared_nominal_fit_once():
         "runs": 3, "success_rate": 0.333, "failures": 2, "flag_recall": 0.5,
         "false_flag_rate": 0.0,
     }  # fmt: skip
-    assert summary["by_condition"]["rotation"]["45"]["flag_recall"] == 0.5
+    assert summary["by_condition"]["rotation"]["45°"]["flag_recall"] == 0.5
     assert summary["by_condition"]["frames"]["8"]["flag_recall"] is None  # no failure
+    lines = report._stability({"summary": summary})
+    assert "| frames | 8 | 1 | 1 | – | 0 |" in lines  # a dash: no failure to flag
+    assert lines[-1] == (
+        "Nominal: 2 seeds, success rate 1, flagged 0.5. Perturbed: 3 runs, success rate "
+        "0.333, flag recall 0.5 over 2 failures, false flags 0."
+    )
 
 
 def _ablation_row(relight, view):
