@@ -63,24 +63,21 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         capture = out_dir / "captures" / f"standard-{frames}x{size}"
         synthesized(config_for("standard", frames=frames, size=size), capture)
     # The full model first: what it selected fixes the options each ablation leaves alone.
-    fit_dirs = {"default": default_fit(out_dir, quick) if quick else work / "default"}
+    default_dir = default_fit(out_dir, quick) if quick else work / "default"
     if not quick:
-        run_fit(capture, fit_dirs["default"], "default", "--restart")
-    record = json.loads((fit_dirs["default"] / "fit.json").read_text())
+        run_fit(capture, default_dir, "default", "--restart")
+    record = json.loads((default_dir / "fit.json").read_text())
     chosen = record["diagnostics"].get("model_selection", {}).get("chosen") or {}
-    to_fit = {}
-    for config in ABLATIONS:
-        if config not in NO_COUNTERPART:
-            fit_config = _with_defaults_choices(config, chosen, work)
-            # None: the full model itself on this capture, not fitted twice.
-            fit_dirs[config] = None if fit_config is None else work / config
-            if fit_config is not None:
-                to_fit[config] = fit_config
+    # An ablation whose config comes back None is the full model itself: not fitted twice.
+    to_fit = {
+        config: path
+        for config in ABLATIONS
+        if config not in NO_COUNTERPART
+        and (path := _with_defaults_choices(config, chosen, work)) is not None
+    }
     calls = [
-        functools.partial(
-            run_fit, capture, fit_dirs[config], str(fit_config), "--restart", in_process=quick
-        )
-        for config, fit_config in to_fit.items()
+        functools.partial(run_fit, capture, work / config, str(path), "--restart", in_process=quick)
+        for config, path in to_fit.items()
     ]
     if quick:  # in this process, one after the other
         for call in calls:
@@ -92,10 +89,10 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         if config in NO_COUNTERPART:
             rows[config] = None
             continue
-        fit_dir = fit_dirs[config]
-        if fit_dir is None:
+        if config != "default" and config not in to_fit:
             rows[config] = {**rows["default"], "same_as_default": True}
             continue
+        fit_dir = default_dir if config == "default" else work / config
         run = run_record(fit_dir)
         wall, rss = run["wall_s"], run["peak_rss_gb"]
         metrics = evaluated(fit_dir, capture)

@@ -42,7 +42,6 @@ import sys
 import numpy as np
 
 from bench.captures import older_than_capture
-from bench.fits import SIDE_BY_SIDE
 
 CONFIG = "default"
 SIZE, FRAMES = 128, 48
@@ -193,7 +192,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
             runs += [(condition, label, overrides, perturbation, seed, nominal) for seed in seeds]
     if not quick:  # every capture first (Mitsuba uses every core), then the fits side by side
         planned = [_planned(work, o, p, seed, quick) for _, _, o, p, seed, _ in runs]
-        _fit_ahead(work, planned, SIDE_BY_SIDE)
+        _fit_ahead(work, planned)
     rows = [_one(work, *run, quick) for run in runs]
     summary = _summary(rows)
     result = {
@@ -239,12 +238,12 @@ def _fit(work, capture, fit_dir, launcher, quick):
             env=fit_cache_env(work, quick), in_process=quick)  # fmt: skip
 
 
-def _fit_ahead(work, planned: list[tuple], jobs: int) -> None:
-    """Fit the full sweep's runs ``jobs`` at a time (each in a process of its own)."""
+def _fit_ahead(work, planned: list[tuple]) -> None:
+    """Fit the full sweep's runs side by side (each in a process of its own), each once."""
     from bench.fits import side_by_side
 
     unique = {str(fit_dir): (capture, fit_dir, launcher) for capture, fit_dir, launcher in planned}
-    side_by_side([functools.partial(_fit, work, *run, False) for run in unique.values()], jobs)
+    side_by_side([functools.partial(_fit, work, *run, False) for run in unique.values()])
 
 
 def _one(work, condition, label, overrides, perturbation, seed, nominal, quick):

@@ -165,7 +165,7 @@ def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(tmp
     capture.mkdir()
     work = tmp_path / "stability_runs"
     planned = [(capture, work / "fits" / name, ("sunstage.cli",)) for name in "abca"]
-    stability._fit_ahead(work, planned, jobs=2)
+    stability._fit_ahead(work, planned)
     assert sorted(name for name, _, _ in calls) == ["a", "b", "c"]  # "a" twice: once
     assert most[0] == 2
     from sunstage.xla_flags import CACHE_VARIABLE
@@ -173,7 +173,7 @@ def test_a_full_sweep_fits_each_capture_once_two_at_a_time_in_a_shared_cache(tmp
     cache = {CACHE_VARIABLE: str(work / "compile_cache")}
     assert all(env == cache and not in_process for _, env, in_process in calls)
     with pytest.raises(RuntimeError, match="failed"):
-        stability._fit_ahead(work, [(capture, work / "fits" / "broken", ("x",))], jobs=2)
+        stability._fit_ahead(work, [(capture, work / "fits" / "broken", ("x",))])
 
 
 def test_a_full_ablation_run_fits_the_full_model_first_then_the_rest_side_by_side(
