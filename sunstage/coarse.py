@@ -19,7 +19,7 @@ Jacobian is taken only at the outline pixels (``renderer.antialias.pixel_edges``
 ``blend_pixel_edges``), through the endpoints of the edges they blend across, whose
 derivatives are written out (:func:`_vertex_jacobian`); frames are rendered one at a time
 (``lax.map``), in groups that run side by side on the CPU's cores
-(:func:`silhouette_parts`). Each step evaluates cost and normal equations at the trial
+(:mod:`sunstage.threads`). Each step evaluates cost and normal equations at the trial
 point in one pass, reused by the next step when accepted. On the standard capture (200
 frames) the silhouette pass takes the median head-rotation error from 2.5 to 1.5 degrees
 and the skin IoU from 0.92 to 0.98; a step takes about 2 s on this 2-core CPU (3.2 s with
@@ -37,12 +37,9 @@ phone's tracking.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
-import functools
 import hashlib
 import math
-import os
 import time
 from pathlib import Path
 
@@ -59,6 +56,7 @@ from renderer.camera import PinholeCamera, rigid_inverse
 from renderer.geometry import triangle_neighbors
 from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize, tile_budget, tile_count
+from sunstage import threads
 from sunstage.capture import MASK_IGNORE, MASK_SKIN, triangle_mask_values
 from sunstage.config import CoarseConfig
 from sunstage.errors import SunstageError
@@ -799,7 +797,7 @@ def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig,
 
 def _normal_equations(frames_flat, face_flat, scale_centre, model, observations, masks,
                       config: CoarseConfig, max_tiles: int, outline_budget: int,
-                      parts: int | None = None, pool=None):  # fmt: skip
+                      parts: int | None = None):  # fmt: skip
     """Return ``(cost, blocks, overflow)``: the cost and Gauss-Newton normal equations at
     the given parameters, in per-frame blocks.
 
@@ -807,9 +805,8 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
     per-frame and ``S`` shared unknowns. Expression smoothness couples neighbouring frames;
     each frame's block sees its neighbours at their current values. The silhouette term
     (``masks`` not None) adds its blocks frame by frame (``lax.map``: rasterizing all frames
-    at once would hold every frame's buffers), in at most ``parts`` groups of frames of
-    equal size (default :func:`silhouette_parts`), evaluated at once on the threads of
-    ``pool`` (a ``concurrent.futures`` executor; without one, one after another). ``overflow`` as in
+    at once would hold every frame's buffers), in ``parts`` groups of frames side by side
+    (:func:`sunstage.threads.map_groups`; default one per core). ``overflow`` as in
     :func:`_mask_terms`.
     """
     cost, blocks = _landmark_normal_equations(frames_flat, face_flat, scale_centre, model,
@@ -817,14 +814,11 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
     if masks is None:
         return cost, blocks, jnp.zeros(2, bool)
     count = frames_flat.shape[0]
-    groups = _frame_groups(count, silhouette_parts(count) if parts is None else parts)
-
-    def group_terms(group):
-        indices, live = group
-        return _mask_blocks(frames_flat, face_flat, indices, live, masks, model, config,
-                            max_tiles, outline_budget)  # fmt: skip
-
-    results = list((pool.map if pool is not None else map)(group_terms, groups))
+    results = threads.map_groups(
+        lambda indices, live: _mask_blocks(frames_flat, face_flat, indices, live, masks, model,
+                                           config, max_tiles, outline_budget),
+        count, parts,
+    )  # fmt: skip
     a, b, c, g_x, g_s = blocks
     for mask_cost, _, (_, _, mc, _, mgs) in results:
         c, g_s, cost = c + mc, g_s + mgs, cost + mask_cost
@@ -834,44 +828,6 @@ def _normal_equations(frames_flat, face_flat, scale_centre, model, observations,
     )
     overflow = jnp.any(jnp.stack([r[1] for r in results]), axis=0)
     return cost, (a, b, c, g_x, g_s), overflow
-
-
-# XLA:CPU runs a lax.map's iterations one after another on one thread, but two programs
-# run side by side when two Python threads call them (JAX lets go of the GIL while one
-# runs). The silhouette term's 200 standard frames at 112 px: 2.72 s as one call, 1.79 s
-# as two calls of 100 frames on two threads (this 2-core machine, 2026-12-21).
-MAX_SILHOUETTE_PARTS = 8
-
-
-def silhouette_parts(frames: int) -> int:
-    """Return how many groups of frames the silhouette term is evaluated in at once: one
-    per CPU core this process may use, up to :data:`MAX_SILHOUETTE_PARTS` and ``frames``;
-    one on an accelerator, which runs one large program best."""
-    if jax.default_backend() != "cpu":
-        return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, min(cores or 1, MAX_SILHOUETTE_PARTS, frames))
-
-
-@functools.cache
-def _threads(count: int) -> concurrent.futures.ThreadPoolExecutor | None:
-    """Return the process's pool of ``count`` threads for :func:`_normal_equations` (None
-    for one: no thread needed); made once, idle between fits."""
-    if count <= 1:
-        return None
-    return concurrent.futures.ThreadPoolExecutor(count, thread_name_prefix="sunstage-silhouette")
-
-
-def _frame_groups(count: int, parts: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Return ``parts`` groups ``(indices, live)`` of equal size covering ``range(count)``
-    in order: equal shapes share one compilation; the last group is padded with repeats of
-    the last frame, which ``live`` (bool) marks as not counted."""
-    size = -(-count // parts)
-    groups = []
-    for start in range(0, count, size):
-        indices = np.arange(start, start + size)
-        groups.append((np.minimum(indices, count - 1).astype(np.int32), indices < count))
-    return groups
 
 
 @eqx.filter_jit
@@ -993,7 +949,6 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
     if masks is not None:
         outline_budget = min(-(-5 * masks.cameras.width // 128) * 128, config.mask_max_pixels)
     max_steps = config.solver.max_steps if max_steps is None else max_steps
-    parts = 1 if masks is None else silhouette_parts(frames.shape[0])
 
     def evaluate(frames, face):
         """Cost and normal equations; retried with more tiles if the head outgrew them."""
@@ -1001,7 +956,7 @@ def _joint_lm(params: CoarseParams, mask, model, observations, config: CoarseCon
         while True:
             cost, blocks, overflow = _normal_equations(
                 frames, face, scale_centre, model, observations, masks, config, max_tiles,
-                outline_budget, parts=parts, pool=_threads(parts),
+                outline_budget,
             )  # fmt: skip
             tiles_overflow, outline_overflow = (bool(v) for v in overflow)
             if outline_overflow and outline_budget < config.mask_max_pixels:

@@ -67,6 +67,7 @@ from renderer.interpolate import sample_texture
 from renderer.rasterize import rasterize, tile_budget, tile_count
 from renderer.shading import _SH_BAND, SPECULAR_MODELS, sh9_basis, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
+from sunstage import threads
 from sunstage.capture import MASK_SKIN, triangle_mask_values
 from sunstage.coarse import _flat_frames, _posed_vertices, with_focal
 from sunstage.config import PhotometricConfig
@@ -810,7 +811,8 @@ def _max_frame_shadow_need(verts, faces, light_dir, resolution: int):
 
 
 class _Shadows:
-    """Per-frame sun visibility of the samples for a given direction (budget kept)."""
+    """Per-frame sun visibility of the samples for a given direction (budget kept), the
+    frames in groups side by side (:func:`sunstage.threads.map_groups`)."""
 
     def __init__(self, verts, faces, points, config: PhotometricConfig):
         self.verts = jnp.asarray(verts)
@@ -846,13 +848,18 @@ class _Shadows:
             return self._last[1]
         if self.budget == 0:  # a first guess from eight frames; an overflow corrects it
             self.ensure_budget(light_dir, slice(None, None, max(1, self.verts.shape[0] // 8)))
+        count = self.verts.shape[0]
         while True:
-            visibility, overflow = _visibility(
-                self.verts, self.faces, self.points, light_dir, self.budget,
-                self.config.shadow_resolution, self.config.shadow_sharpness,
-                self.config.shadow_bias, self.config.shadows == "hard",
+            groups = threads.map_groups(
+                lambda indices, _: _visibility(
+                    self.verts[indices], self.faces, self.points[indices], light_dir,
+                    self.budget, self.config.shadow_resolution, self.config.shadow_sharpness,
+                    self.config.shadow_bias, self.config.shadows == "hard",
+                ),
+                count,
             )  # fmt: skip
-            if not bool(overflow):
+            if not any(bool(overflow) for _, overflow in groups):
+                visibility = jnp.concatenate([v for v, _ in groups])[:count]
                 self._last = (key, visibility)
                 return visibility
             self.grow_after_overflow(light_dir)
@@ -1519,7 +1526,13 @@ def sun_search(search: Samples, search_weight, albedo0, candidates, config: Phot
     # The search has no specular (k_s = 0): its lobe is named once, so that candidates
     # that differ in it alone (model selection's) share one compiled search.
     solve = dataclasses.replace(LinearSolve.of(config, traced), specular_model="blinn_phong")
-    return _search_costs(search, albedo_search, candidates, exposure, search_weight, solve)
+    count = candidates.shape[0]
+    costs = threads.map_groups(
+        lambda indices, _: _search_costs(search, albedo_search, candidates[indices], exposure,
+                                         search_weight, solve),
+        count,
+    )  # fmt: skip
+    return jnp.concatenate(costs)[:count]
 
 
 def finish_fit(inputs: FitInputs, config: PhotometricConfig, reflectance, lighting, exposure,

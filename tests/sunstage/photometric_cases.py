@@ -40,13 +40,20 @@ def compilations(caplog, clear: bool = True):
     compiled = collections.Counter()
     if clear:
         jax.clear_caches()
-    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
-        start = len(caplog.records)
-        yield compiled
-        for record in caplog.records[start:]:
-            match = re.match(r"Compiling jit\((\w+)\)", record.getMessage())
-            if match:
-                compiled[match.group(1)] += 1
+    # The global flag, not the jax.log_compiles() context, which holds for this thread
+    # only: the fit compiles some steps on its pool's threads (sunstage.threads).
+    logging_before = jax.config.jax_log_compiles
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="jax"):
+            start = len(caplog.records)
+            yield compiled
+            for record in caplog.records[start:]:
+                match = re.match(r"Compiling jit\((\w+)\)", record.getMessage())
+                if match:
+                    compiled[match.group(1)] += 1
+    finally:
+        jax.config.update("jax_log_compiles", logging_before)
 
 
 def synthetic_capture(tmp_path_factory, model, name, *, shared=False, **overrides):

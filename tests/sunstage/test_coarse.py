@@ -206,11 +206,9 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
 
 
 def test_the_silhouette_term_is_the_same_in_groups_of_frames_on_threads(model):
-    """The normal equations with the frames' silhouette terms evaluated in groups (the
-    last padded with a repeated frame that must count for nothing), on threads or one
-    after another, equal those of all frames at once."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """The normal equations with the frames' silhouette terms evaluated in groups on
+    threads (the last padded with a repeated frame that must count for nothing) equal
+    those of all frames at once."""
     from sunstage.coarse import (
         _flat_frames,
         _flat_shared,
@@ -218,7 +216,6 @@ def test_the_silhouette_term_is_the_same_in_groups_of_frames_on_threads(model):
         _tile_budget,
         initial_params,
         mask_observations,
-        silhouette_parts,
     )
 
     observations, masks = _off_mean_face(model)
@@ -231,14 +228,13 @@ def test_the_silhouette_term_is_the_same_in_groups_of_frames_on_threads(model):
     observed = mask_observations(model, masks[:5], five.cameras, 64)
     tiles = _tile_budget(model, frames, shared, observed.cameras)
 
-    def normal_equations(parts, pool=None):
+    def normal_equations(parts):
         return _normal_equations(frames, shared, params.face.log_scale, model, five, observed,
-                                 config, tiles, 384, parts=parts, pool=pool)  # fmt: skip
+                                 config, tiles, 384, parts=parts)  # fmt: skip
 
     cost, blocks, overflow = normal_equations(1)
     assert float(cost) > 0 and not bool(jnp.any(overflow))
-    with ThreadPoolExecutor(2) as pool:
-        grouped = [normal_equations(2, pool), normal_equations(3)]  # groups of 3 and of 2
+    grouped = [normal_equations(2), normal_equations(3)]  # groups of 3 and of 2, on threads
     for got_cost, got_blocks, got_overflow in grouped:
         np.testing.assert_allclose(float(got_cost), float(cost), rtol=1e-5)
         for got, want in zip(got_blocks, blocks, strict=True):
@@ -246,7 +242,6 @@ def test_the_silhouette_term_is_the_same_in_groups_of_frames_on_threads(model):
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
                                        atol=1e-4 * float(jnp.max(jnp.abs(want))))  # fmt: skip
         assert not bool(jnp.any(got_overflow))
-    assert silhouette_parts(1) == 1 and 1 <= silhouette_parts(200) <= 200
 
 
 def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):

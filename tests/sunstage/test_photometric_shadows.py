@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from sunstage import photometric
+from sunstage import photometric, threads
 from sunstage.config import PhotometricConfig
 
 
@@ -49,12 +49,30 @@ def test_the_same_direction_is_not_shadowed_twice(monkeypatch):
         return visibility(*args)
 
     monkeypatch.setattr(photometric, "_visibility", counted)
+    groups = len(threads.groups(2, threads.cpu_parts(2)))  # one call per group of frames
     sun = jnp.asarray([0.0, 0.8, 0.6])
     first = shadows(sun)
     assert shadows(jnp.asarray([0.0, 0.8, 0.6])) is first
-    assert len(calls) == 1
+    assert len(calls) == groups
     other = shadows(jnp.asarray([0.1, 0.8, 0.6]))
-    assert len(calls) == 2 and not np.array_equal(np.asarray(other), np.asarray(first))
+    assert len(calls) == 2 * groups and not np.array_equal(np.asarray(other), np.asarray(first))
+
+
+def test_frames_shadowed_in_groups_on_threads_match_one_pass(monkeypatch):
+    """Three frames in groups of two (the last padded) or of one, side by side on threads,
+    give the visibility of all three in one pass, in frame order."""
+    verts, faces, points = _frames()
+    verts = np.concatenate([verts, verts[:1] + np.float32([0.0, 0.01, 0.0])])
+    points = jnp.concatenate([points, points[:1] + jnp.asarray([[[0.0, 0.01, 0.0]]])])
+    config = PhotometricConfig(shadow_resolution=64)
+    sun = jnp.asarray([0.0, 0.8, 0.6])
+    results = {}
+    for parts in (1, 2, 3):
+        monkeypatch.setattr(threads, "cpu_parts", lambda count, parts=parts: parts)
+        results[parts] = np.asarray(photometric._Shadows(verts, faces, points, config)(sun))
+    assert results[1].shape == (3, 256)
+    for parts in (2, 3):
+        np.testing.assert_array_equal(results[parts], results[1])
 
 
 def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
