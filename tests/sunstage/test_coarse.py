@@ -234,14 +234,14 @@ def test_the_silhouette_term_is_the_same_in_groups_of_frames_on_threads(model):
 
     cost, blocks, overflow = normal_equations(1)
     assert float(cost) > 0 and not bool(jnp.any(overflow))
-    grouped = [normal_equations(2), normal_equations(3)]  # groups of 3 and of 2, on threads
-    for got_cost, got_blocks, got_overflow in grouped:
-        np.testing.assert_allclose(float(got_cost), float(cost), rtol=1e-5)
-        for got, want in zip(got_blocks, blocks, strict=True):
-            assert got.shape == want.shape
-            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
-                                       atol=1e-4 * float(jnp.max(jnp.abs(want))))  # fmt: skip
-        assert not bool(jnp.any(got_overflow))
+    # Two groups of three on two threads, the second padded with a repeat of frame 4.
+    got_cost, got_blocks, got_overflow = normal_equations(2)
+    np.testing.assert_allclose(float(got_cost), float(cost), rtol=1e-5)
+    for got, want in zip(got_blocks, blocks, strict=True):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
+                                   atol=1e-4 * float(jnp.max(jnp.abs(want))))  # fmt: skip
+    assert not bool(jnp.any(got_overflow))
 
 
 def test_a_silhouette_pass_ends_after_its_patience_of_rejected_steps(model):

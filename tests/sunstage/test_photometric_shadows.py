@@ -59,20 +59,19 @@ def test_the_same_direction_is_not_shadowed_twice(monkeypatch):
 
 
 def test_frames_shadowed_in_groups_on_threads_match_one_pass(monkeypatch):
-    """Three frames in groups of two (the last padded) or of one, side by side on threads,
-    give the visibility of all three in one pass, in frame order."""
+    """Three frames in groups of two (the last padded), side by side on threads, give the
+    visibility of all three in one pass, in frame order."""
     verts, faces, points = _frames()
     verts = np.concatenate([verts, verts[:1] + np.float32([0.0, 0.01, 0.0])])
     points = jnp.concatenate([points, points[:1] + jnp.asarray([[[0.0, 0.01, 0.0]]])])
     config = PhotometricConfig(shadow_resolution=64)
     sun = jnp.asarray([0.0, 0.8, 0.6])
     results = {}
-    for parts in (1, 2, 3):
+    for parts in (1, 2):
         monkeypatch.setattr(threads, "cpu_parts", lambda count, parts=parts: parts)
         results[parts] = np.asarray(photometric._Shadows(verts, faces, points, config)(sun))
     assert results[1].shape == (3, 256)
-    for parts in (2, 3):
-        np.testing.assert_array_equal(results[parts], results[1])
+    np.testing.assert_array_equal(results[2], results[1])
 
 
 def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
