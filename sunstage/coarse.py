@@ -855,8 +855,9 @@ def _landmark_normal_equations(frames_flat, face_flat, scale_centre, model, obse
 def _mask_blocks(frames_flat, face_flat, indices, live, masks, model, config: CoarseConfig,
                  max_tiles: int, outline_budget: int):  # fmt: skip
     """Return the silhouette term of the frames ``indices``: ``(cost, overflow, (A, B, C,
-    g_x, g_s))`` with ``A``, ``B``, ``g_x`` per listed frame and the rest summed; frames not
-    ``live`` (padding) count for nothing."""
+    g_x, g_s))`` with ``A``, ``B``, ``g_x`` per listed frame (the caller drops the padding's
+    rows) and the rest summed over the ``live`` frames only. Padding repeats a listed frame,
+    so its overflow is that frame's."""
     take = lambda x: x[indices]  # noqa: E731
     items = (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance)
     cost, overflow, (a, b, c, g_x, g_s) = jax.lax.map(
@@ -866,12 +867,8 @@ def _mask_blocks(frames_flat, face_flat, indices, live, masks, model, config: Co
         jax.tree.map(take, items),
     )  # fmt: skip
     on = live.astype(cost.dtype)
-    return (
-        jnp.sum(on * cost),
-        jnp.any(overflow & live[:, None], axis=0),
-        (a * on[:, None, None], b * on[:, None, None], jnp.sum(on[:, None, None] * c, axis=0),
-         g_x * on[:, None], jnp.sum(on[:, None] * g_s, axis=0)),
-    )  # fmt: skip
+    summed = (jnp.sum(on[:, None, None] * c, axis=0), jnp.sum(on[:, None] * g_s, axis=0))
+    return jnp.sum(on * cost), jnp.any(overflow, axis=0), (a, b, summed[0], g_x, summed[1])
 
 
 @eqx.filter_jit

@@ -785,20 +785,20 @@ def _direction_covariance(samples, normal, albedo_px, lighting, k_s_px, shinines
 
 
 @eqx.filter_jit
-def _visibility(verts, faces, points, light_dir, max_tiles: int, resolution: int,
+def _visibility(verts, faces, points, indices, light_dir, max_tiles: int, resolution: int,
                 sharpness: float, bias: float, hard: bool):  # fmt: skip
-    """Return ``(visibility (N, M), overflow)``: the sun visibility of every frame's samples
-    (a shadow map per frame), and whether any frame's map overflowed ``max_tiles``."""
+    """Return ``(visibility (K, M), overflow)``: the sun visibility of the samples of the
+    frames ``indices`` (``(K,)``, into ``verts`` and ``points``; a shadow map per frame),
+    and whether any of their maps overflowed ``max_tiles``."""
 
-    def one(item):
-        frame_verts, frame_points = item
-        shadow = shadow_map(frame_verts, faces, light_dir, resolution=resolution,
+    def one(index):
+        shadow = shadow_map(verts[index], faces, light_dir, resolution=resolution,
                             cull_backfaces=True, max_tiles=max_tiles)  # fmt: skip
-        visibility = sun_visibility(frame_points, shadow, sharpness=sharpness, bias=bias,
+        visibility = sun_visibility(points[index], shadow, sharpness=sharpness, bias=bias,
                                     mode="hard" if hard else "soft")  # fmt: skip
         return visibility, shadow.overflow
 
-    visibility, overflow = jax.lax.map(one, (verts, points))
+    visibility, overflow = jax.lax.map(one, indices)
     return visibility, jnp.any(overflow)
 
 
@@ -852,8 +852,8 @@ class _Shadows:
         while True:
             groups = threads.map_groups(
                 lambda indices, _: _visibility(
-                    self.verts[indices], self.faces, self.points[indices], light_dir,
-                    self.budget, self.config.shadow_resolution, self.config.shadow_sharpness,
+                    self.verts, self.faces, self.points, indices, light_dir, self.budget,
+                    self.config.shadow_resolution, self.config.shadow_sharpness,
                     self.config.shadow_bias, self.config.shadows == "hard",
                 ),
                 count,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -60,7 +60,7 @@ def map_groups(fn: Callable, count: int, parts: int | None = None) -> list:
     in ``parts`` (default :func:`cpu_parts`), the calls run side by side on :func:`pool`'s
     threads."""
     parts = cpu_parts(count) if parts is None else parts
-    chosen: Sequence = groups(count, parts)
+    chosen = groups(count, parts)
     executor = pool(len(chosen))
     if executor is None:
         return [fn(*group) for group in chosen]

@@ -45,7 +45,7 @@ def test_the_same_direction_is_not_shadowed_twice(monkeypatch):
     visibility = photometric._visibility
 
     def counted(*args):
-        calls.append(args[3])
+        calls.append(args[4])  # the light direction
         return visibility(*args)
 
     monkeypatch.setattr(photometric, "_visibility", counted)
