@@ -726,6 +726,9 @@ def _project(samples, normal, reflectance, direction, visibility, exposure, robu
 _project_jit = eqx.filter_jit(_project)
 
 
+_SUN_STEP_DIFFERENCE = 1e-3  # radians: the direction step's finite difference
+
+
 @eqx.filter_jit
 def _direction_step(samples, normal, reflectance, lighting, visibility, exposure, robust,
                     damping, config: LinearSolve):  # fmt: skip
@@ -746,9 +749,17 @@ def _direction_step(samples, normal, reflectance, lighting, visibility, exposure
                               exposure, config.specular_model)  # fmt: skip
         return (jnp.sqrt(robust)[..., None] * (pred - samples.color)).reshape(-1)
 
-    zero = jnp.zeros(2)
-    r = residual(zero)
-    jac = jax.jacfwd(residual)(zero)  # (P, 2)
+    # The Jacobian by central differences: the five residuals are one batched pass of the
+    # projected residual, which XLA:CPU compiles in half the time of its forward-mode
+    # derivative through the closed-form solves (jacfwd; the test suite's costliest
+    # compilation): 3.7 s against 7.6 s on a solver test's fit, whose step ran in 11.9
+    # against 10.1 ms. The difference's error is of order h²; there its step agreed with
+    # jacfwd's to 2e-4 relative, and a step is only kept if it lowers the cost.
+    h = _SUN_STEP_DIFFERENCE
+    offsets = jnp.array([[0.0, 0.0], [h, 0.0], [0.0, h], [-h, 0.0], [0.0, -h]], jnp.float32)
+    residuals = jax.vmap(residual)(offsets)
+    r = residuals[0]
+    jac = ((residuals[1:3] - residuals[3:5]) / (2 * h)).T  # (P, 2)
     jtj = jac.T @ jac
     jtr = jac.T @ r
     step = -jnp.linalg.solve(jtj + damping * jnp.diag(jnp.diag(jtj)) + 1e-9 * jnp.eye(2), jtr)
