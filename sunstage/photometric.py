@@ -13,7 +13,7 @@ radiance ``L``. Every block but the sun direction and the displacement is linear
 others are fixed, so the fit alternates closed-form solves (robustly weighted least squares):
 
 - albedo per texel given the shading (a ratio of splatted sums, pulled toward its
-  neighbourhood so that unseen texels are filled);
+  neighbourhood; unseen texels take the seen ones' mean, blended in at their border);
 - sun RGB and sky SH jointly given albedo and shadows (10 unknowns per channel);
 - ``k_s`` per region for each shininess on a grid, the best kept;
 - one exposure per frame;
@@ -450,23 +450,29 @@ def _neighbourhood_mean(image):
     return _box3(image) / count[..., None]
 
 
+# Unseen texels take the mean of the seen ones, blended into their seen neighbours over
+# about 1/128 of the map (a normalised box-filter average; FILL_PRIOR_WEIGHT is the mean's
+# weight against a neighbourhood of seen texels). A capture that turns in the sun sees the
+# face from the front only: at 256², 44% of the standard capture's skin texels (the sides
+# of the face, the neck, the ears) have no sample. A push-pull fill had given each the
+# average of the nearest coarser block with data: visible blocks, dark where a block
+# held the half-lit texels at the edge of the seen face. On that capture (same coarse fit)
+# the skin albedo's scale-invariant RMSE went 0.0835 -> 0.0532 and the novel views 25.35
+# -> 25.70 dB, relighting 26.34 -> 26.33 dB, the sun 1.61 degrees off both times.
+FILL_PRIOR_WEIGHT = 0.1
+
+
 def _fill(image, known):
-    """Return ``image`` with texels where ``known`` is False filled by push-pull: known
-    values are averaged down a pyramid, and each unknown texel takes the value of the
-    finest level that has data around it. ``image`` must be square with a power-of-two side."""
-    weight = known.astype(image.dtype)
-    levels = []
-    total, count = image * weight[..., None], weight
-    while total.shape[0] > 1:
-        levels.append((total, count))
-        half = total.shape[0] // 2
-        total = total.reshape(half, 2, half, 2, -1).sum(axis=(1, 3))
-        count = count.reshape(half, 2, half, 2).sum(axis=(1, 3))
-    filled = total / jnp.maximum(count, 1e-12)[..., None]
-    for total, count in reversed(levels):
-        coarse = jnp.repeat(jnp.repeat(filled, 2, axis=0), 2, axis=1)
-        filled = jnp.where(count[..., None] > 0, total / jnp.maximum(count, 1e-12)[..., None],
-                           coarse)  # fmt: skip
+    """Return ``image`` (``(T, T, C)``) with the texels where ``known`` is False filled:
+    the mean of the known texels, blended into the known neighbours nearby."""
+    weight = known.astype(image.dtype)[..., None]
+    total, count = image * weight, weight
+    mean = jnp.sum(total, axis=(0, 1), keepdims=True) / jnp.maximum(jnp.sum(count), 1.0)
+    # Box passes of variance 2/3 texel² each: a blur of about T/128 texels.
+    passes = max(1, math.ceil(1.5 * (image.shape[0] / 128) ** 2))
+    for _ in range(passes):  # means, not sums: count becomes the known share nearby
+        total, count = _box3(total) / 9.0, _box3(count) / 9.0
+    filled = (total + FILL_PRIOR_WEIGHT * mean) / (count + FILL_PRIOR_WEIGHT)
     return jnp.where(known[..., None], image, filled)
 
 

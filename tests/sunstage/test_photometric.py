@@ -251,6 +251,34 @@ def test_the_albedo_prior_averages_each_texels_neighbours_inside_the_map(size):
     np.testing.assert_allclose(mean, total / count[..., None], rtol=1e-6)
 
 
+@pytest.mark.parametrize("size", [64, 256])
+def test_unseen_texels_take_the_seen_mean_blended_in_at_the_border(size):
+    """The left third of the map is seen: mostly 0.2, a bright 0.8 band along its edge.
+    Texels far from it take the seen mean; those next to it lean toward the band; in
+    between the fill changes smoothly, with no blocks (a push-pull fill jumped from one
+    pyramid block's value to the next)."""
+    import jax.numpy as jnp
+
+    image = np.zeros((size, size, 3), np.float32)
+    known = np.zeros((size, size), bool)
+    edge = size // 3
+    known[:, :edge] = True
+    image[:, :edge] = 0.2
+    image[:, edge - size // 32 : edge] = 0.8
+    image[0, 0] = [0.1, 0.3, 0.5]  # one known texel with its own colour stays as it is
+    filled = np.asarray(photometric._fill(jnp.asarray(image), jnp.asarray(known)))
+    np.testing.assert_array_equal(filled[known], image[known])
+    mean = image[known].mean(0)
+    np.testing.assert_allclose(filled[size // 2, -1], mean, atol=1e-4)
+    row = filled[size // 2, edge:, 0]
+    assert row[0] > mean[0] + 0.5 * (0.8 - mean[0])  # next to the band: mostly the band
+    assert np.all(np.diff(row) <= 1e-6)  # toward the mean without going back
+    if size >= 128:  # the blend spans T/128 texels: at 64² it is one texel wide
+        assert np.abs(np.diff(row)).max() < 0.3 * (0.8 - mean[0])  # no jump anywhere
+    nothing = photometric._fill(jnp.asarray(image), jnp.zeros((size, size), bool))
+    assert np.all(np.isfinite(np.asarray(nothing)))
+
+
 def _specular_case(counts, brighter_last=0.0):
     """Return ``(samples, lighting)``: regions of ``counts`` samples of k_s 0.03 at exponent
     32 under a sun above, with noise; the last region's views along the light, far from
