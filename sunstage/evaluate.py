@@ -307,7 +307,12 @@ def _geometry_errors(scene, root: Path) -> dict:
 
 
 def _albedo_si_rmse(scene, root: Path, truth: dict) -> float:
-    """Scale-invariant (per channel) albedo RMSE over the model's skin texels."""
+    """Scale-invariant (per channel) albedo RMSE over the model's skin texels but the brows.
+
+    The model's skin region takes in the eyebrows (1.5% of its texels at 256²), but brows
+    are hair: a capture's masks leave them out (DESIGN.md: 128, ignore), so no sample ever
+    lands there, and their error measured how the unseen texels were filled, not the fit
+    (the standard capture's default fit: 0.0532 with them, 0.0489 without)."""
     import cv2
 
     from sunstage.capture import read_exr
@@ -317,6 +322,9 @@ def _albedo_si_rmse(scene, root: Path, truth: dict) -> float:
     true_albedo = read_exr(root / truth["maps"]["albedo"])
     true_small = cv2.resize(true_albedo, (size, size), interpolation=cv2.INTER_AREA)
     names = list(scene.model.region_names)
-    skin = np.asarray(scene.model.region_uv_masks(size))[names.index("skin")]
+    regions = np.asarray(scene.model.region_uv_masks(size))
+    skin = regions[names.index("skin")]
+    if "eyebrows" in names:
+        skin = skin & ~regions[names.index("eyebrows")]
     scale = (ours[skin] * true_small[skin]).sum(0) / np.maximum((ours[skin] ** 2).sum(0), 1e-12)
     return float(np.sqrt(np.mean((ours[skin] * scale - true_small[skin]) ** 2)))

@@ -129,3 +129,34 @@ def test_a_capture_without_test_frames_is_a_clear_error(truth_fit, tmp_path):
         capture_output=True, text=True, check=False,
     )  # fmt: skip
     assert result.returncode == 2 and "no test frames" in result.stderr
+
+
+def test_the_albedo_error_leaves_the_brows_out_and_counts_every_other_skin_texel(tmp_path):
+    """Brows are hair that a capture's masks ignore: an albedo wrong only there scores 0;
+    wrong on one skin texel elsewhere, it does not."""
+    from types import SimpleNamespace
+
+    from morphable import load_builtin
+    from sunstage.capture import write_exr
+    from sunstage.evaluate import _albedo_si_rmse
+
+    model = load_builtin()
+    size = 64
+    names = list(model.region_names)
+    regions = np.asarray(model.region_uv_masks(size))
+    truth = np.random.default_rng(0).uniform(0.2, 0.6, (size, size, 3)).astype(np.float32)
+    write_exr(tmp_path / "albedo.exr", truth)
+    record = {"maps": {"albedo": "albedo.exr"}}
+
+    def error(albedo):
+        scene = SimpleNamespace(reflectance=SimpleNamespace(albedo=albedo), model=model)
+        return _albedo_si_rmse(scene, tmp_path, record)
+
+    brows = regions[names.index("eyebrows")] & regions[names.index("skin")]
+    assert brows.sum() > 0
+    wrong_brows = np.where(brows[..., None], 0.05, truth).astype(np.float32)
+    assert error(wrong_brows) < 1e-6
+    row, col = np.argwhere(regions[names.index("skin")] & ~brows)[0]
+    wrong_skin = truth.copy()
+    wrong_skin[row, col] = 0.05
+    assert error(wrong_skin) > 1e-3
