@@ -189,7 +189,9 @@ def test_silhouette_term_fixes_what_landmarks_leave_open(model):
     observations, masks = _off_mean_face(model)
     masks[3] = None  # a frame without a mask takes part through its landmarks only
     without = coarse_fit(model, observations, CoarseConfig(mask_weight=0.0), masks=masks)
-    config = CoarseConfig(mask_levels=3, mask_steps=6)
+    # Two levels of nine steps fit as well as three of six (skin IoU 0.969 at worst, the
+    # hairline +0.012 on the mean, both ways) in two thirds of the time (42 against 62 s).
+    config = CoarseConfig(mask_levels=2, mask_steps=9)
     with_masks = coarse_fit(model, observations, config, masks=masks)
     hairline = coarse_fit(model, observations, dataclasses.replace(config, hairline_weight=1.0),
                           masks=masks)  # fmt: skip
