@@ -18,10 +18,11 @@ demo: $(STAMP)
 	$(BIN)/sunstage demo --out demo_output
 
 # Two workers, a test file to each at a time (module fixtures are built once). The head
-# model is built first, so that the workers do not race to build its cache.
+# model is built first, so that the workers do not race to build its cache. The slowest
+# tests are listed at the end: the suite runs close to its 15-minute budget.
 test: $(STAMP)
 	$(BIN)/sunstage model build
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
