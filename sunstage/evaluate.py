@@ -307,15 +307,16 @@ def _geometry_errors(scene, root: Path) -> dict:
 
 
 def _albedo_si_rmse(scene, root: Path, truth: dict) -> float:
-    """Scale-invariant (per channel) albedo RMSE over the model's skin texels but the brows.
+    """Scale-invariant (per channel) albedo RMSE over the model's skin texels, less the
+    regions a capture's masks ignore (``sunstage.capture.MASK_IGNORED_REGIONS``).
 
-    The model's skin region takes in the eyebrows (1.5% of its texels at 256²), but brows
-    are hair: a capture's masks leave them out (DESIGN.md: 128, ignore), so no sample ever
-    lands there, and their error measured how the unseen texels were filled, not the fit
-    (the standard capture's default fit: 0.0532 with them, 0.0489 without)."""
+    The model's skin region takes in the eyebrows (1.5% of its texels at 256²), but a
+    skin mask marks brows 128 (ignore), so no sample ever lands there, and their error
+    measured how the unseen texels were filled, not the fit (the standard capture's
+    default fit: 0.0532 with them, 0.0489 without)."""
     import cv2
 
-    from sunstage.capture import read_exr
+    from sunstage.capture import MASK_IGNORED_REGIONS, read_exr
 
     ours = np.asarray(scene.reflectance.albedo)
     size = ours.shape[0]
@@ -324,7 +325,7 @@ def _albedo_si_rmse(scene, root: Path, truth: dict) -> float:
     names = list(scene.model.region_names)
     regions = np.asarray(scene.model.region_uv_masks(size))
     skin = regions[names.index("skin")]
-    if "eyebrows" in names:
-        skin = skin & ~regions[names.index("eyebrows")]
+    for name in set(MASK_IGNORED_REGIONS) & set(names):
+        skin = skin & ~regions[names.index(name)]
     scale = (ours[skin] * true_small[skin]).sum(0) / np.maximum((ours[skin] ** 2).sum(0), 1e-12)
     return float(np.sqrt(np.mean((ours[skin] * scale - true_small[skin]) ** 2)))

@@ -131,13 +131,14 @@ def test_a_capture_without_test_frames_is_a_clear_error(truth_fit, tmp_path):
     assert result.returncode == 2 and "no test frames" in result.stderr
 
 
-def test_the_albedo_error_leaves_the_brows_out_and_counts_every_other_skin_texel(tmp_path):
-    """Brows are hair that a capture's masks ignore: an albedo wrong only there scores 0;
-    wrong on one skin texel elsewhere, it does not."""
+def test_the_albedo_error_leaves_out_what_masks_ignore_and_counts_other_skin_texels(tmp_path):
+    """The brows are in the model's skin region, but a skin mask ignores them (as every
+    region of MASK_IGNORED_REGIONS): an albedo wrong only there scores 0; wrong on one
+    other skin texel, it does not."""
     from types import SimpleNamespace
 
     from morphable import load_builtin
-    from sunstage.capture import write_exr
+    from sunstage.capture import MASK_IGNORED_REGIONS, write_exr
     from sunstage.evaluate import _albedo_si_rmse
 
     model = load_builtin()
@@ -152,11 +153,12 @@ def test_the_albedo_error_leaves_the_brows_out_and_counts_every_other_skin_texel
         scene = SimpleNamespace(reflectance=SimpleNamespace(albedo=albedo), model=model)
         return _albedo_si_rmse(scene, tmp_path, record)
 
-    brows = regions[names.index("eyebrows")] & regions[names.index("skin")]
-    assert brows.sum() > 0
-    wrong_brows = np.where(brows[..., None], 0.05, truth).astype(np.float32)
-    assert error(wrong_brows) < 1e-6
-    row, col = np.argwhere(regions[names.index("skin")] & ~brows)[0]
+    skin = regions[names.index("skin")]
+    ignored = skin & np.any([regions[names.index(n)] for n in MASK_IGNORED_REGIONS], axis=0)
+    assert (ignored & regions[names.index("eyebrows")]).sum() > 0
+    wrong_ignored = np.where(ignored[..., None], 0.05, truth).astype(np.float32)
+    assert error(wrong_ignored) < 1e-6
+    row, col = np.argwhere(skin & ~ignored)[0]
     wrong_skin = truth.copy()
     wrong_skin[row, col] = 0.05
     assert error(wrong_skin) > 1e-3
