@@ -237,6 +237,15 @@ _RENDER = jax.jit(render_lights, static_argnames=_STATICS)
 _OLAT = jax.jit(render_olat, static_argnames=_STATICS)
 _NORMALS = jax.jit(_covered_normals, static_argnames="budget")
 _SHADOW_NEED = jax.jit(_max_shadow_need, static_argnames="resolution")
+# The tile budgets those compilations were made with, kept for the process: by mesh
+# (triangle count) and view size, shadow ones by mesh and map size. A budget only grows, so
+# a later renderer of the same views takes an earlier one's budget (and its compilation)
+# instead of its own slightly smaller need: the demo's light-stage outputs, each with a
+# renderer of its own, compiled a fourth render of 5 s for a 12,288-slot budget beside one
+# of 14,336. A view of another size gets a budget of its own: one sized for a 256² view
+# and used at 64² would compile that view again and raster with three times the slots.
+_RASTER_BUDGETS: dict[tuple[int, int, int], int] = {}
+_SHADOW_BUDGETS: dict[tuple[int, int], int] = {}
 
 
 class FitRenderer:
@@ -282,9 +291,8 @@ class FitRenderer:
         # Pixels are shaded at supersample x supersample points and box-filtered (why:
         # SUPERSAMPLE).
         self.supersample = int(supersample)
-        self._budget = 0
-        self._shadow_budget: dict[int, int] = {}  # by shadow-map resolution
         self._measured_lights: set[tuple[int, int]] = set()  # (resolution, light count)
+        self._measured_sphere: set[int] = set()  # shadow-map resolutions
 
     def shadow_resolution_for(self, camera) -> int:
         """Return the shadow-map side for a view: the renderer's, or by default 256 up to
@@ -293,32 +301,39 @@ class FitRenderer:
             return self.shadow_resolution
         return 256 if max(camera.width, camera.height) <= 256 else 512
 
+    def _keys(self, camera, resolution: int) -> tuple[tuple[int, int, int], tuple[int, int]]:
+        triangles = int(self.assets.faces.shape[0])
+        return (triangles, camera.height, camera.width), (triangles, resolution)
+
     def _budgets(self, camera, verts, directions, resolution: int) -> dict:
-        # Budgets only grow, in coarse steps, so a sequence of views compiles a few times;
-        # the shadow budget is sized for lights from anywhere the first time (see
-        # BUDGET_DIRECTIONS).
+        # Budgets only grow, in coarse steps (_RASTER_BUDGETS), so a sequence of views
+        # compiles a few times; the shadow budget is sized for lights from anywhere the
+        # first time (see BUDGET_DIRECTIONS).
+        raster_key, shadow_key = self._keys(camera, resolution)
         pos_h, _ = camera.project(verts)
         need = int(tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True))
-        self._budget = max(self._budget, tile_budget(need))
+        _RASTER_BUDGETS[raster_key] = max(_RASTER_BUDGETS.get(raster_key, 0), tile_budget(need))
         shadow_need = 0
         if directions.shape[0]:
             shadow_need = int(
                 _SHADOW_NEED(verts, self.assets.faces, directions, resolution=resolution)
             )
-        if resolution not in self._shadow_budget:
+        if resolution not in self._measured_sphere:  # this renderer's head, once a map size
             sphere = jnp.asarray(fibonacci_directions(BUDGET_DIRECTIONS, -90.0), jnp.float32)
             sphere_need = _SHADOW_NEED(verts, self.assets.faces, sphere, resolution=resolution)
             shadow_need = max(shadow_need, int(sphere_need))
-        known = self._shadow_budget.get(resolution, 0)
-        self._shadow_budget[resolution] = max(known, tile_budget(shadow_need))
-        return self._known(resolution)
+            self._measured_sphere.add(resolution)
+        known = _SHADOW_BUDGETS.get(shadow_key, 0)
+        _SHADOW_BUDGETS[shadow_key] = max(known, tile_budget(shadow_need))
+        return self._known(camera, resolution)
 
-    def _known(self, resolution: int) -> dict | None:
-        if not self._budget or resolution not in self._shadow_budget:
+    def _known(self, camera, resolution: int) -> dict | None:
+        raster_key, shadow_key = self._keys(camera, resolution)
+        if raster_key not in _RASTER_BUDGETS or shadow_key not in _SHADOW_BUDGETS:
             return None
         return {
-            "budget": self._budget,
-            "shadow_budget": self._shadow_budget[resolution],
+            "budget": _RASTER_BUDGETS[raster_key],
+            "shadow_budget": _SHADOW_BUDGETS[shadow_key],
             "shadow_resolution": resolution,
         }
 
@@ -331,7 +346,7 @@ class FitRenderer:
         A light count not rendered before is measured first: its call may compile, and
         if it overflowed, that compilation would be thrown away."""
         key = (resolution, int(lights.shape[0]))
-        budgets = self._known(resolution)
+        budgets = self._known(camera, resolution)
         if budgets is None or key not in self._measured_lights:
             budgets = self._budgets(camera, verts, lights, resolution)
             self._measured_lights.add(key)
