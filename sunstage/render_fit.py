@@ -213,6 +213,12 @@ def _max_shadow_need(verts, faces, directions, *, resolution):
     return jnp.max(need(directions))
 
 
+def _view_need(faces, camera, verts):
+    # Jitted (_VIEW_NEED): op by op, the count's few dozen operations compile one by one
+    # at every new view size.
+    return tile_count(camera.project(verts)[0], faces, camera.resolution, cull_backfaces=True)
+
+
 def _covered_normals(assets, camera, verts, *, budget):
     surface = _surface(assets, camera, verts, budget)
     normal = jnp.where(surface.fragments.mask[..., None], surface.normal, 0.0)
@@ -237,6 +243,7 @@ _RENDER = jax.jit(render_lights, static_argnames=_STATICS)
 _OLAT = jax.jit(render_olat, static_argnames=_STATICS)
 _NORMALS = jax.jit(_covered_normals, static_argnames="budget")
 _SHADOW_NEED = jax.jit(_max_shadow_need, static_argnames="resolution")
+_VIEW_NEED = jax.jit(_view_need)
 # The tile budgets those compilations were made with, kept for the process: by mesh
 # (triangle count) and view size, shadow ones by mesh and map size. A budget only grows, so
 # a later renderer of the same views takes an earlier one's budget (and its compilation)
@@ -310,8 +317,7 @@ class FitRenderer:
         # compiles a few times; the shadow budget is sized for lights from anywhere the
         # first time (see BUDGET_DIRECTIONS).
         raster_key, shadow_key = self._keys(camera, resolution)
-        pos_h, _ = camera.project(verts)
-        need = int(tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True))
+        need = int(_VIEW_NEED(self.assets.faces, camera, verts))
         _RASTER_BUDGETS[raster_key] = max(_RASTER_BUDGETS.get(raster_key, 0), tile_budget(need))
         shadow_need = 0
         if directions.shape[0]:
@@ -427,9 +433,7 @@ class FitRenderer:
     def normals(self, camera, verts) -> np.ndarray:
         """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""
         verts = jnp.asarray(verts, jnp.float32)
-        pos_h, _ = camera.project(verts)
-        need = tile_count(pos_h, self.assets.faces, camera.resolution, cull_backfaces=True)
-        budget = tile_budget(int(need))
+        budget = tile_budget(int(_VIEW_NEED(self.assets.faces, camera, verts)))
         normal, overflow = _NORMALS(self.assets, camera, verts, budget=budget)
         assert not bool(overflow)
         return np.asarray(normal)

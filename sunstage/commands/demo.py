@@ -66,10 +66,11 @@ def _preview_reflectance(model, size: int):
 
 def run(args: argparse.Namespace) -> int:
     console = Console()
+    # Not at import: every command builds the parser.
     from morphable import load_builtin
     from sunstage.config import load_config
     from sunstage.lightstage import composite
-    from sunstage.render_fit import FitRenderer  # not at import: every command builds the parser
+    from sunstage.render_fit import SUPERSAMPLE, FitRenderer
 
     config = load_config(args.config)
     start = time.perf_counter()
@@ -87,8 +88,16 @@ def run(args: argparse.Namespace) -> int:
     size = args.size
     focal = 1.7 * size
     target = center + jnp.array([0.0, 0.02, 0.0])
-    # The renderer of every fit (sunstage.render_fit), on the mean head with region colours.
-    renderer = FitRenderer(model, _preview_reflectance(model, 128), ("skin",))
+    # The renderer of every fit (sunstage.render_fit), on the mean head with region colours,
+    # its pixels supersampled as every output's and its texture the size of the fit's:
+    # where the shaded sizes agree (a 64-pixel turn shades 128², as the fit's previews of
+    # the 128² capture do), the fit's renders reuse the turn's compilation.
+    renderer = FitRenderer(
+        model,
+        _preview_reflectance(model, config.photometric.texture_size),
+        ("skin",),
+        supersample=SUPERSAMPLE,
+    )
 
     def camera_at(angle):
         eye = target + 0.45 * jnp.array([math.sin(angle), 0.0, math.cos(angle)])

@@ -102,26 +102,27 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
 def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, caplog, monkeypatch):
     """Tile budgets are kept for the process by mesh and view size: a second renderer,
     whose view needs fewer slots than the first's, takes the first's budget and compiles
-    nothing, and renders what a budget of its own gives; a view of another size gets a
-    budget of its own, so going back to the first size compiles nothing either."""
+    nothing (a larger budget rasterizes the same fragments: tests/renderer/test_rasterize.py).
+    A view of another size gets a budget of its own and leaves the first size's as it was,
+    so going back to the first size would compile nothing either."""
     import dataclasses
 
-    from renderer.rasterize import tile_budget, tile_count
+    import jax.numpy as jnp
+
+    from renderer.rasterize import tile_budget
     from sunstage import render_fit
     from tests.sunstage.photometric_cases import compilations
 
     monkeypatch.setattr(render_fit, "_RASTER_BUDGETS", {})
     monkeypatch.setattr(render_fit, "_SHADOW_BUDGETS", {})
     scene = lightstage.load_fit(fit_dir)
-    near, verts = scene.cameras[0], scene.verts[0]
+    near, verts = scene.cameras[0], jnp.asarray(scene.verts[0])
     far = dataclasses.replace(near, fx=near.fx * 0.6, fy=near.fy * 0.6)  # the head smaller
-
-    def need(camera):
-        pos_h, _ = camera.project(verts)
-        faces = np.asarray(scene.model.faces)
-        return tile_budget(int(tile_count(pos_h, faces, camera.resolution, cull_backfaces=True)))
-
-    assert need(far) < need(near)  # a renderer of its own would compile the far view again
+    faces = jnp.asarray(scene.model.faces)
+    # A renderer of its own would compile the far view again.
+    assert tile_budget(int(render_fit._VIEW_NEED(faces, far, verts))) < tile_budget(
+        int(render_fit._VIEW_NEED(faces, near, verts))
+    )
     sun, rgb, sky = np.array([0.5, 0.6, 0.62]) / 0.9999, np.ones(3), np.zeros((9, 3))
 
     def renderer():
@@ -130,13 +131,14 @@ def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, ca
 
     with compilations(caplog) as compiled:
         renderer().render(near, verts, sun, rgb, sky)
-        shared = renderer().render(far, verts, sun, rgb, sky)[0]
-        small = renderer()
-        small.render(near.resized(32, 32), verts, sun, rgb, sky)
-        small.render(near, verts, sun, rgb, sky)
-    assert compiled["render_lights"] == 2  # the 64² view and the 32² one
-    monkeypatch.setattr(render_fit, "_RASTER_BUDGETS", {})
-    np.testing.assert_array_equal(shared, renderer().render(far, verts, sun, rgb, sky)[0])
+        assert renderer().render(far, verts, sun, rgb, sky)[0].max() > 0.1
+    assert compiled["render_lights"] == 1
+    small, smaller = renderer(), near.resized(32, 32)
+    resolution = small.shadow_resolution_for(near)
+    before = small._known(near, resolution)
+    small._budgets(smaller, verts, jnp.asarray(sun[None], jnp.float32), resolution)
+    assert small._known(near, resolution) == before
+    assert small._known(smaller, resolution)["budget"] < before["budget"]
 
 
 def test_olat_combination_equals_the_direct_environment_render(fit_dir, tmp_path):
