@@ -22,7 +22,7 @@ def capture_dir(tmp_path_factory, model):
 
     out = tmp_path_factory.mktemp("fit") / "capture"
     config = config_for(
-        "tiny", renderer="sunstage", frames=4, size=64, texture_size=64,
+        "tiny", renderer="sunstage", frames=4, size=64, texture_size=128,
         olat=0, other_suns=0, other_skies=0, views=0,
     )  # fmt: skip
     synthesize(config, out, model=model)
