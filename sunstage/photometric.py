@@ -254,9 +254,12 @@ def regions(model) -> tuple[str, ...]:
 
 def posed_vertices(model, params: CoarseParams) -> np.ndarray:
     """Return ``(N, V, 3)`` world vertices of every frame of a coarse fit."""
-    face = params.face
-    frames = _flat_frames(params.frames)
-    return np.asarray(jax.jit(jax.vmap(lambda f: _posed_vertices(model, face, f)))(frames))
+    return np.asarray(_posed_frames(model, params.face, _flat_frames(params.frames)))
+
+
+@eqx.filter_jit  # the model an argument: a jitted closure over it compiled on every call
+def _posed_frames(model, face, frames):
+    return jax.vmap(lambda frame: _posed_vertices(model, face, frame))(frames)
 
 
 def neutral_vertices(model, params: CoarseParams) -> np.ndarray:
@@ -1410,7 +1413,8 @@ def photometric_fit(
             visibility = timed("shadows", shadows, lighting.sun_direction)
             cost, pred = _cost(level_samples, cut(normal), reflectance, lighting, cut(visibility),
                                exposure, level_weight, scale, lobe)  # fmt: skip
-            state_finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in
+            # NumPy, not jnp: jnp's isfinite and all compile for every leaf's shape.
+            state_finite = all(np.isfinite(np.asarray(leaf)).all() for leaf in
                                jax.tree.leaves((reflectance, lighting, exposure)))  # fmt: skip
             if not (math.isfinite(cost) and state_finite):
                 if history and history[-1]["stage"] == "rollback":
