@@ -47,6 +47,20 @@ os.environ.setdefault("SUNSTAGE_COMPILE_CACHE", "off")
 import pytest  # noqa: E402
 
 
+def cache_reader_environment() -> dict[str, str]:
+    """Return the variables that let a process the tests start (a fit they kill, a notebook
+    kernel) read the suite's compilations, and never write to it (a write of a process
+    being killed could be left cut short); empty when the suite runs without its cache."""
+    cache = os.environ[_CACHE_VARIABLE]
+    if cache == "off":
+        return {}
+    return {
+        "JAX_COMPILATION_CACHE_DIR": cache,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1e9",
+        "JAX_COMPILATION_CACHE_MAX_SIZE": str(8 << 30),  # the suite's, which locks its files
+    }
+
+
 def pytest_unconfigure(config):
     if _OWNS_CACHE and os.environ[_CACHE_VARIABLE] != "off":  # after every worker is done
         shutil.rmtree(os.environ[_CACHE_VARIABLE], ignore_errors=True)

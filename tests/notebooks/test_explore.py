@@ -5,10 +5,16 @@ from pathlib import Path
 import nbformat
 from nbclient import NotebookClient
 
+from tests.conftest import cache_reader_environment
+
 NOTEBOOK = Path(__file__).parents[2] / "notebooks" / "explore.ipynb"
 
 
 def test_explore_notebook_executes_on_a_fit(truth_fit_dir, monkeypatch):
+    # The kernel renders frame 0 of the truth fit as tests/sunstage/test_lightstage.py
+    # does: it reads those compilations from the suite's cache.
+    for name, value in cache_reader_environment().items():
+        monkeypatch.setenv(name, value)
     monkeypatch.setenv("SUNSTAGE_FIT", str(truth_fit_dir))
     monkeypatch.setenv("SUNSTAGE_SIZE", "64")
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's inline backend draws PNGs

@@ -16,6 +16,7 @@ import trimesh
 from sunstage import photometric
 from sunstage.config import ConfigError, PhotometricConfig
 from sunstage.metrics import angle_deg
+from tests.conftest import cache_reader_environment
 from tests.sunstage.photometric_cases import (
     SMALL,
     interrupt_in_the_second_level,
@@ -133,14 +134,7 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
     # instead of compiling them again, and never write to it (a write of a process being
     # killed could be left cut short). What is tested is the resuming and the outputs.
     config = SMALL
-    cache = os.environ.get("SUNSTAGE_TESTS_JAX_CACHE", "off")
-    environment = dict(os.environ)
-    if cache != "off":
-        environment.update(
-            JAX_COMPILATION_CACHE_DIR=cache,
-            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9",
-            JAX_COMPILATION_CACHE_MAX_SIZE=str(8 << 30),  # the suite's, which locks its files
-        )
+    environment = {**os.environ, **cache_reader_environment()}
     from sunstage.config import FitConfig, to_toml
 
     config_file.write_text(to_toml(FitConfig(photometric=config)))
