@@ -269,8 +269,10 @@ def neutral_vertices(model, params: CoarseParams) -> np.ndarray:
 
 
 @eqx.filter_jit
-def _tile_need(verts, faces, camera):
-    # Jitted: op by op, the count's few hundred small operations took ~20 ms per frame.
+def view_tile_need(verts, faces, camera):
+    """Return the rasterizer's tile slots for one view of a mesh, back faces culled
+    (``renderer.rasterize.tile_count``). Jitted: op by op, the count's few hundred small
+    operations took ~20 ms per frame, and compiled one by one at every new view size."""
     return tile_count(camera.project(verts)[0], faces, camera.resolution, cull_backfaces=True)
 
 
@@ -328,7 +330,7 @@ def _gather(model, verts, cameras, images, masks, count: int, seed: int):
     fields = {k: [] for k in ("color", "uv", "normal", "dp_du", "dp_dv", "view", "points")}
     region, weight, triangles, barycentrics = [], [], [], []
 
-    need = max(int(_tile_need(jnp.asarray(verts[i]), faces, camera))
+    need = max(int(view_tile_need(jnp.asarray(verts[i]), faces, camera))
                for i, camera in enumerate(cameras))  # fmt: skip
     budget = tile_budget(need)
     for i, camera in enumerate(cameras):

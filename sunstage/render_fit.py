@@ -23,10 +23,10 @@ from renderer.geometry import (
     triangle_neighbors,
 )
 from renderer.interpolate import interpolate, sample_texture, surface_normals
-from renderer.rasterize import rasterize, tile_budget, tile_count
+from renderer.rasterize import rasterize, tile_budget
 from renderer.shading import SPECULAR_MODELS, sh9_irradiance
 from renderer.shadow import shadow_map, shadow_tile_count, sun_visibility
-from sunstage.photometric import Lighting, Reflectance, fibonacci_directions
+from sunstage.photometric import Lighting, Reflectance, fibonacci_directions, view_tile_need
 
 # Shadow comparison of the photometric fit's defaults (PhotometricConfig), so that a render
 # matches what was fitted.
@@ -213,12 +213,6 @@ def _max_shadow_need(verts, faces, directions, *, resolution):
     return jnp.max(need(directions))
 
 
-def _view_need(faces, camera, verts):
-    # Jitted (_VIEW_NEED): op by op, the count's few dozen operations compile one by one
-    # at every new view size.
-    return tile_count(camera.project(verts)[0], faces, camera.resolution, cull_backfaces=True)
-
-
 def _covered_normals(assets, camera, verts, *, budget):
     surface = _surface(assets, camera, verts, budget)
     normal = jnp.where(surface.fragments.mask[..., None], surface.normal, 0.0)
@@ -243,7 +237,6 @@ _RENDER = jax.jit(render_lights, static_argnames=_STATICS)
 _OLAT = jax.jit(render_olat, static_argnames=_STATICS)
 _NORMALS = jax.jit(_covered_normals, static_argnames="budget")
 _SHADOW_NEED = jax.jit(_max_shadow_need, static_argnames="resolution")
-_VIEW_NEED = jax.jit(_view_need)
 # The tile budgets those compilations were made with, kept for the process: by mesh
 # (triangle count) and view size, shadow ones by mesh and map size. A budget only grows, so
 # a later renderer of the same views takes an earlier one's budget (and its compilation)
@@ -317,7 +310,7 @@ class FitRenderer:
         # compiles a few times; the shadow budget is sized for lights from anywhere the
         # first time (see BUDGET_DIRECTIONS).
         raster_key, shadow_key = self._keys(camera, resolution)
-        need = int(_VIEW_NEED(self.assets.faces, camera, verts))
+        need = int(view_tile_need(verts, self.assets.faces, camera))
         _RASTER_BUDGETS[raster_key] = max(_RASTER_BUDGETS.get(raster_key, 0), tile_budget(need))
         shadow_need = 0
         if directions.shape[0]:
@@ -433,7 +426,7 @@ class FitRenderer:
     def normals(self, camera, verts) -> np.ndarray:
         """Return ``(H, W, 3)`` world shading normals (displacement applied; 0 off the head)."""
         verts = jnp.asarray(verts, jnp.float32)
-        budget = tile_budget(int(_VIEW_NEED(self.assets.faces, camera, verts)))
+        budget = tile_budget(int(view_tile_need(verts, self.assets.faces, camera)))
         normal, overflow = _NORMALS(self.assets, camera, verts, budget=budget)
         assert not bool(overflow)
         return np.asarray(normal)

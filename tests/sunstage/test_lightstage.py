@@ -111,6 +111,7 @@ def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, ca
 
     from renderer.rasterize import tile_budget
     from sunstage import render_fit
+    from sunstage.photometric import view_tile_need
     from tests.sunstage.photometric_cases import compilations
 
     monkeypatch.setattr(render_fit, "_RASTER_BUDGETS", {})
@@ -120,8 +121,8 @@ def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, ca
     far = dataclasses.replace(near, fx=near.fx * 0.6, fy=near.fy * 0.6)  # the head smaller
     faces = jnp.asarray(scene.model.faces)
     # A renderer of its own would compile the far view again.
-    assert tile_budget(int(render_fit._VIEW_NEED(faces, far, verts))) < tile_budget(
-        int(render_fit._VIEW_NEED(faces, near, verts))
+    assert tile_budget(int(view_tile_need(verts, faces, far))) < tile_budget(
+        int(view_tile_need(verts, faces, near))
     )
     sun, rgb, sky = np.array([0.5, 0.6, 0.62]) / 0.9999, np.ones(3), np.zeros((9, 3))
 
