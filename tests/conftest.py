@@ -33,13 +33,14 @@ jax.config.update("jax_enable_x64", False)
 # code instead of releasing it (_release_compiled_code) compiled 11% fewer of them and
 # took as long (328 s against 333 in pytest's timing, within this machine's noise).
 _CACHE_VARIABLE = "SUNSTAGE_TESTS_JAX_CACHE"
+_CACHE_MAX_BYTES = 8 << 30
 _OWNS_CACHE = _CACHE_VARIABLE not in os.environ
 if _OWNS_CACHE:
     os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="sunstage-tests-jax-cache-")
 if os.environ[_CACHE_VARIABLE] != "off":
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
-    jax.config.update("jax_compilation_cache_max_size", 8 << 30)
+    jax.config.update("jax_compilation_cache_max_size", _CACHE_MAX_BYTES)
 # Nor does the command line's own cache (sunstage.xla_flags) serve the fits the tests run
 # in subprocesses: they compile as on a fresh machine and leave nothing in the home folder.
 os.environ.setdefault("SUNSTAGE_COMPILE_CACHE", "off")
@@ -57,7 +58,7 @@ def cache_reader_environment() -> dict[str, str]:
     return {
         "JAX_COMPILATION_CACHE_DIR": cache,
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1e9",
-        "JAX_COMPILATION_CACHE_MAX_SIZE": str(8 << 30),  # the suite's, which locks its files
+        "JAX_COMPILATION_CACHE_MAX_SIZE": str(_CACHE_MAX_BYTES),  # a limit turns on file locks
     }
 
 
