@@ -26,7 +26,9 @@ and the skin IoU from 0.92 to 0.98; a step takes about 2 s on this 2-core CPU (3
 the frames in one group), and the whole coarse fit about 70 s with compilation.
 
 ``solver.method = "adam"`` (the ``paper`` config) instead runs full-batch Adam on the same
-cost (:func:`_total_cost`), for comparison with the paper's schedule.
+cost (:func:`_total_cost`), for comparison with the paper's schedule; its silhouette term
+runs in the same groups of frames (an epoch of the standard capture: 1.4 s median in one
+group, 1.0 s in two, five runs each, 2026-12-25).
 
 Initialisation is per-frame PnP (``cv2.solvePnP``) of the mean shape's landmarks, with the
 scale set from an inter-ocular distance prior. Residuals: robust (pseudo-Huber) landmark
@@ -705,18 +707,21 @@ def _shared_prior(face_flat, scale_centre, observations, config: CoarseConfig):
     return prior, diagonal
 
 
-@eqx.filter_jit
-def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks,
-                config: CoarseConfig, max_tiles: int):  # fmt: skip
-    """Return the same cost Levenberg-Marquardt minimises, as one differentiable function
-    of all parameters (neighbour coupling included): what the Adam path descends."""
+def _landmark_cost(frames_flat, face_flat, scale_centre, model, observations,
+                   config: CoarseConfig):  # fmt: skip
+    """Return the cost of the landmark, expression-prior, smoothness and head-position
+    residuals (neighbour coupling included) and of the shared unknowns' priors."""
     frame_residual, args = _frame_residual_fn(frames_flat, model, observations, config)
     in_axes = (0, None) + (0,) * len(args)
     residual = jax.vmap(frame_residual, in_axes=in_axes)(frames_flat, face_flat, *args)
     prior, _ = _shared_prior(face_flat, scale_centre, observations, config)
-    cost = jnp.sum(residual**2) + jnp.sum(prior**2)
-    if masks is None:
-        return cost
+    return jnp.sum(residual**2) + jnp.sum(prior**2)
+
+
+def _mask_cost(frames_flat, face_flat, indices, live, masks, model, config: CoarseConfig,
+               max_tiles: int):  # fmt: skip
+    """Return the silhouette (and hairline) cost of the frames ``indices``, rendered one at a
+    time (``lax.map``); ``live`` False marks padding, which costs nothing."""
 
     def frame_mask_cost(item):
         frame, camera, target, weight, skin_distance = item
@@ -730,24 +735,48 @@ def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks
         return cost
 
     items = (frames_flat, masks.cameras, masks.target, masks.weight, masks.skin_distance)
-    return cost + jnp.sum(jax.lax.map(frame_mask_cost, items))
+    costs = jax.lax.map(frame_mask_cost, jax.tree.map(lambda x: x[indices], items))
+    return jnp.sum(jnp.where(live, costs, 0.0))
 
 
-_adam_value_and_grad = eqx.filter_jit(
-    eqx.filter_value_and_grad(
-        lambda flat, scale_centre, model, observations, masks, config, max_tiles: _total_cost(
-            flat[0], flat[1], scale_centre, model, observations, masks, config, max_tiles
-        )
-    )
-)
+@eqx.filter_jit
+def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks,
+                config: CoarseConfig, max_tiles: int):  # fmt: skip
+    """Return the same cost Levenberg-Marquardt minimises, as one differentiable function
+    of all parameters: what the Adam path descends (in parts, :func:`_adam`)."""
+    cost = _landmark_cost(frames_flat, face_flat, scale_centre, model, observations, config)
+    if masks is None:
+        return cost
+    count = frames_flat.shape[0]
+    return cost + _mask_cost(frames_flat, face_flat, jnp.arange(count, dtype=jnp.int32),
+                             jnp.ones(count, bool), masks, model, config, max_tiles)  # fmt: skip
+
+
+def _flat_landmark_cost(flat, scale_centre, model, observations, config):
+    return _landmark_cost(flat[0], flat[1], scale_centre, model, observations, config)
+
+
+def _flat_mask_cost(flat, indices, live, masks, model, config, max_tiles):
+    return _mask_cost(flat[0], flat[1], indices, live, masks, model, config, max_tiles)
+
+
+# The Adam path's gradient in parts: the landmarks and priors in one call, the silhouette
+# term in groups of frames side by side on the CPU's cores (sunstage.threads), as
+# Levenberg-Marquardt's normal equations are, so that the two schedules' times compare
+# the optimisers, not the cores they use.
+_landmark_gradient = eqx.filter_jit(eqx.filter_value_and_grad(_flat_landmark_cost))
+_mask_gradient = eqx.filter_jit(eqx.filter_value_and_grad(_flat_mask_cost))
 
 
 @jax.jit
-def _adam_update(flat, state, grad, lr):
-    """Return Adam's new ``(params, state)``: optax's Adam moments (Kingma and Ba's
+def _adam_update(flat, state, gradients, lr):
+    """Return ``(cost, params, state)`` after one Adam step on the sum of the parts'
+    ``gradients`` (a list of ``(cost, grad)``): optax's Adam moments (Kingma and Ba's
     defaults, which the paper used) scaled by a learning rate per parameter."""
+    cost = sum(value for value, _ in gradients)
+    grad = jax.tree.map(lambda *parts: sum(parts), *(g for _, g in gradients))
     direction, state = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8).update(grad, state)
-    return jax.tree.map(lambda x, d, rate: x - rate * d, flat, direction, lr), state
+    return cost, jax.tree.map(lambda x, d, rate: x - rate * d, flat, direction, lr), state
 
 
 class StopFit(Exception):
@@ -758,7 +787,7 @@ def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig,
           masks, progress=None):  # fmt: skip
     """Return ``(params, steps, cost)`` after ``solver.max_steps`` full-batch Adam steps
     with per-parameter learning rates (``config.adam``), on the cost of
-    :func:`_total_cost`."""
+    :func:`_total_cost`, its gradient in parts (:func:`_adam_update`)."""
     rates = config.adam
     frame_rates = _flat_frames(
         FrameParams(
@@ -777,17 +806,24 @@ def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig,
     lr = (frame_rates * frame_free, shared_rates * shared_free)
     max_tiles = 0 if masks is None else _tile_budget(model, flat[0], flat[1], masks.cameras)
     state = optax.scale_by_adam().init(flat)
+    count = flat[0].shape[0]
     cost = math.inf
     step = 0
     try:
         for step in range(1, config.solver.max_steps + 1):
-            value, grad = _adam_value_and_grad(
-                flat, scale_centre, model, observations, masks, config, max_tiles
-            )
-            cost = float(value)
+            gradients = [_landmark_gradient(flat, scale_centre, model, observations, config)]
+            if masks is not None:
+                gradients += threads.map_groups(
+                    lambda indices, live, flat=flat: _mask_gradient(
+                        flat, indices, live, masks, model, config, max_tiles
+                    ),
+                    count,
+                )  # fmt: skip
+            value, stepped, stepped_state = _adam_update(flat, state, gradients, lr)
+            cost = float(value)  # the cost at ``flat``, before the step
             if not math.isfinite(cost):
                 raise SunstageError("the Adam coarse fit diverged (non-finite cost)")
-            flat, state = _adam_update(flat, state, grad, lr)
+            flat, state = stepped, stepped_state
             if progress is not None:
                 progress("adam", step, cost)
     except StopFit:

@@ -5,7 +5,10 @@
 per epoch over every training frame, on the same image model and samples, with the soft
 shadows recomputed (and differentiated through) at every step. It exists to compare like
 with like: the same samples, initial sun (the same search), robust cost and regularisers,
-only the optimiser differs.
+only the optimiser differs. For the same reason an epoch's frames run in groups side by
+side on the CPU's cores, as the default solver's per-frame passes do (on the standard
+capture, 2.3 s an epoch in one group and 1.5-1.7 s in two, on this 2-core machine,
+2026-12-25).
 
 Parameters and their Adam step sizes (``photometric.adam``; table B.2):
 
@@ -35,6 +38,7 @@ from jaxtyping import Array, Float
 from renderer.geometry import safe_normalize
 from renderer.interpolate import sample_texture
 from renderer.shadow import shadow_map, sun_visibility
+from sunstage import threads
 from sunstage.config import PhotometricConfig
 from sunstage.metrics import angle_deg
 from sunstage.photometric import (
@@ -81,12 +85,17 @@ def reflectance_of(params: PaperParams, specular_model: str) -> Reflectance:
                        params.displacement_mm * 1e-3, specular_model)  # fmt: skip
 
 
-def _loss(params: PaperParams, samples, verts, faces, weight, config: PhotometricConfig,
-          max_tiles: int):  # fmt: skip
-    """Return ``(cost, overflow)``: the robust photometric cost per sample plus the
-    displacement regularisers, with the soft shadows of the current sun (differentiable in
-    its direction), and whether any frame's shadow map overflowed ``max_tiles``."""
+def _frames_cost(params: PaperParams, samples, verts, faces, weight, indices, live, count,
+                 config: PhotometricConfig, max_tiles: int):  # fmt: skip
+    """Return ``(cost, overflow)`` of the frames ``indices`` (int32; ``live`` False marks
+    padding, which costs nothing): their robust photometric cost divided by ``count``, the
+    whole batch's sample weight, so that groups of frames add up to the batch's cost; with
+    the soft shadows of the current sun (differentiable in its direction), and whether any
+    of the frames' shadow maps overflowed ``max_tiles``."""
     lighting = lighting_of(params)
+    samples = jax.tree.map(lambda x: x[indices], samples)
+    verts = verts[indices]
+    weight = weight[indices] * live[:, None]
 
     def frame_visibility(item):
         frame_verts, frame_points = item
@@ -104,31 +113,52 @@ def _loss(params: PaperParams, samples, verts, faces, weight, config: Photometri
     else:
         visibility, overflows = jax.lax.map(frame_visibility, (verts, samples.points))
         overflow = jnp.any(overflows)
-    displacement = params.displacement_mm * 1e-3
-    normal = shading_normals(samples, displacement)
+    normal = shading_normals(samples, params.displacement_mm * 1e-3)
     albedo_px = sample_texture(params.albedo, samples.uv)
     k_s_px = params.k_s[samples.region]
     s_px = jnp.maximum(params.shininess, 1.0)[samples.region]
-    exposure = jnp.exp(params.log_exposure)
+    exposure = jnp.exp(params.log_exposure[indices])
     pred = render_samples(samples, normal, albedo_px, lighting, k_s_px, s_px, visibility,
                           exposure, config.specular_model)  # fmt: skip
     r2 = jnp.sum((pred - samples.color) ** 2, axis=-1)
     scale2 = config.robust_scale**2
-    data = jnp.sum(weight * jnp.log1p(r2 / scale2)) * scale2 / jnp.maximum(jnp.sum(weight), 1.0)
-    d = displacement
+    return jnp.sum(weight * jnp.log1p(r2 / scale2)) * scale2 / count, overflow
+
+
+def _regulariser(params: PaperParams, config: PhotometricConfig):
+    """The displacement's smoothness and magnitude terms."""
+    d = params.displacement_mm * 1e-3
     lap = d[1:-1, 1:-1] * 4 - d[:-2, 1:-1] - d[2:, 1:-1] - d[1:-1, :-2] - d[1:-1, 2:]
-    regulariser = (config.displacement_smoothness * jnp.mean(lap * lap)
-                   + config.displacement_magnitude * jnp.mean(d * d))  # fmt: skip
-    return data + regulariser, overflow
+    return (config.displacement_smoothness * jnp.mean(lap * lap)
+            + config.displacement_magnitude * jnp.mean(d * d))  # fmt: skip
+
+
+def _loss(params: PaperParams, samples, verts, faces, weight, config: PhotometricConfig,
+          max_tiles: int):  # fmt: skip
+    """Return ``(cost, overflow)`` of the whole batch in one call: what an epoch descends
+    (:func:`_frames_cost` of every frame plus :func:`_regulariser`)."""
+    count = weight.shape[0]
+    cost, overflow = _frames_cost(params, samples, verts, faces, weight,
+                                  jnp.arange(count, dtype=jnp.int32), jnp.ones(count, bool),
+                                  jnp.maximum(jnp.sum(weight), 1.0), config, max_tiles)  # fmt: skip
+    return cost + _regulariser(params, config), overflow
+
+
+# One group of frames' cost and gradient: the epoch's frames run in groups side by side on
+# the CPU's cores (sunstage.threads), as the default solver's per-frame passes do, so that
+# the comparison of the two schedules is about the optimiser, not about the cores used.
+_frames_gradient = eqx.filter_jit(eqx.filter_value_and_grad(_frames_cost, has_aux=True))
 
 
 @eqx.filter_jit
-def _epoch(params, state, rates, samples, verts, faces, weight, train, config, max_tiles: int):
-    """Return ``(params, state, loss, overflow)`` after one full-batch Adam step; with
-    ``overflow`` (a shadow map outgrew ``max_tiles``) the step is not to be kept."""
-    (loss, overflow), grad = eqx.filter_value_and_grad(_loss, has_aux=True)(
-        params, samples, verts, faces, weight, config, max_tiles
-    )
+def _adam_step(params, state, rates, gradients, train, config):
+    """Return ``(params, state, loss)`` after one Adam step on the groups' summed
+    ``gradients`` (a list of ``((cost, overflow), grad)``) plus the regulariser's."""
+    regulariser, grad = eqx.filter_value_and_grad(_regulariser)(params, config)
+    loss = regulariser
+    for (cost, _), group_grad in gradients:
+        loss = loss + cost
+        grad = jax.tree.map(jnp.add, grad, group_grad)
     direction, state = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8).update(grad, state)
     params = jax.tree.map(lambda x, d, rate: x - rate * d, params, direction, rates)
     # Projections: albedo and k_s stay physical; exposures keep a geometric mean of 1 over
@@ -140,7 +170,23 @@ def _epoch(params, state, rates, samples, verts, faces, weight, train, config, m
         params,
         (jnp.clip(params.albedo, 0.0, 1.0), jnp.maximum(params.k_s, 0.0), log_e - mean),
     )
-    return params, state, loss, overflow
+    return params, state, loss
+
+
+def _epoch(params, state, rates, samples, verts, faces, weight, count, train, config,
+           max_tiles: int):  # fmt: skip
+    """Return ``(params, state, loss, overflow)`` after one full-batch Adam step, the
+    frames' gradients computed in groups side by side (:func:`sunstage.threads.map_groups`);
+    with ``overflow`` (a shadow map outgrew ``max_tiles``) the step is not to be kept."""
+    gradients = threads.map_groups(
+        lambda indices, live: _frames_gradient(params, samples, verts, faces, weight, indices,
+                                               live, count, config, max_tiles),
+        weight.shape[0],
+    )  # fmt: skip
+    overflow = any(bool(overflow) for (_, overflow), _ in gradients)
+    if overflow:
+        return params, state, math.nan, True
+    return (*_adam_step(params, state, rates, gradients, train, config), False)
 
 
 def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, albedo0, observed,
@@ -188,6 +234,7 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
     base_rates = _rates(params, config)
     verts = jnp.asarray(inputs.verts)
     faces = jnp.asarray(faces)
+    count = jnp.maximum(jnp.sum(weight), 1.0)  # the batch's sample weight, for every group
     schedule = config.adam
     tick = time.perf_counter()
     loss = math.nan
@@ -197,12 +244,14 @@ def adam_fit(inputs: FitInputs, faces, config: PhotometricConfig, direction, alb
             shadows.ensure_budget(lighting_of(params).sun_direction)
         decay = 0.1 ** (epoch // schedule.decay_every)
         rates = jax.tree.map(lambda r, decay=decay: r * decay, base_rates)
-        stepped = _epoch(params, state, rates, samples, verts, faces, weight, train, config,
-                         max(shadows.budget, 1))  # fmt: skip
-        if bool(stepped[3]):  # a frame's shadows had holes: a larger budget, the same epoch
+        stepped = _epoch(params, state, rates, samples, verts, faces, weight, count, train,
+                         config, max(shadows.budget, 1))  # fmt: skip
+        if stepped[3]:  # a frame's shadows had holes: a larger budget, the same epoch
             shadows.grow_after_overflow(lighting_of(params).sun_direction)
-            stepped = _epoch(params, state, rates, samples, verts, faces, weight, train,
+            stepped = _epoch(params, state, rates, samples, verts, faces, weight, count, train,
                              config, shadows.budget)  # fmt: skip
+            if stepped[3]:
+                raise PhotometricError("shadow map tile budget overflow (a bug)")
         params, state, value, _ = stepped
         loss = float(value)
         if not math.isfinite(loss):

@@ -32,7 +32,7 @@ SMALL = PhotometricConfig(
 
 @contextlib.contextmanager
 def compilations(caplog, clear: bool = True):
-    """Count the block's compilations by jitted function name: ``compiled["_epoch"]``.
+    """Count the block's compilations by jitted function name: ``compiled["_adam_step"]``.
 
     The caches are cleared first (unless ``clear`` is false: then what an earlier block
     compiled is reused), so that every compilation the block needs is one (a

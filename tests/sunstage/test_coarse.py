@@ -559,3 +559,49 @@ def test_the_adam_paths_cost_has_the_same_hairline_term_as_levenberg_marquardt(m
     np.testing.assert_allclose(float(total), float(lm_cost), rtol=1e-4)
     without = _total_cost(frames, shared, centre, model, observations, observed, off, tiles)
     assert float(total) > float(without) + 1.0  # the half-way identity leaves the hairline off
+
+
+def test_the_adam_paths_gradient_in_parts_is_the_whole_costs(model):
+    """Adam's gradient in parts (the landmarks and priors, then the silhouette in groups of
+    frames, a padded group among them) and its step's cost are the one-call cost's."""
+    import equinox as eqx
+    import optax
+
+    from sunstage.coarse import (
+        _adam_update,
+        _flat_frames,
+        _flat_shared,
+        _landmark_gradient,
+        _mask_gradient,
+        _tile_budget,
+        _total_cost,
+    )
+
+    truth, cameras, _, observed = _hairline_case(model)
+    landmarks = project_landmarks(model, truth, cameras) + 2.0
+    observations = LandmarkObservations(landmarks, jnp.ones(2, bool), cameras, jnp.arange(2))
+    face = FaceParams(truth.face.identity * 0.5, truth.face.log_scale)
+    flat = (_flat_frames(truth.frames), _flat_shared(face, truth.camera))
+    tiles = _tile_budget(model, *flat, observed.cameras)
+    centre, config = jnp.asarray(0.0), CoarseConfig(hairline_weight=1.0)
+    whole = eqx.filter_jit(eqx.filter_value_and_grad(
+        lambda flat, model, observations, masks: _total_cost(
+            flat[0], flat[1], centre, model, observations, masks, config, tiles)
+    ))  # fmt: skip
+    want_cost, want = whole(flat, model, observations, observed)
+    parts = [
+        _landmark_gradient(flat, centre, model, observations, config),
+        _mask_gradient(flat, jnp.asarray([0], jnp.int32), jnp.asarray([True]), observed, model,
+                       config, tiles),
+        # Padding repeats the last frame and must cost nothing.
+        _mask_gradient(flat, jnp.asarray([1, 1], jnp.int32), jnp.asarray([True, False]),
+                       observed, model, config, tiles),
+    ]  # fmt: skip
+    assert all(float(cost) > 1.0 for cost, _ in parts)  # every part has a say
+    got = jax.tree.map(lambda *grads: sum(grads), *(grad for _, grad in parts))
+    for got_part, want_part in zip(got, want, strict=True):
+        np.testing.assert_allclose(np.asarray(got_part), np.asarray(want_part), rtol=1e-4,
+                                   atol=1e-5 * float(jnp.abs(want_part).max()))  # fmt: skip
+    lr = jax.tree.map(lambda x: jnp.full_like(x, 1e-3), flat)
+    cost, _, _ = _adam_update(flat, optax.scale_by_adam().init(flat), parts, lr)
+    np.testing.assert_allclose(float(cost), float(want_cost), rtol=1e-5)

@@ -74,23 +74,37 @@ def test_frames_shadowed_in_groups_on_threads_match_one_pass(monkeypatch):
     np.testing.assert_array_equal(results[2], results[1])
 
 
+def _paper_case(verts, points, varied: bool = False):
+    """Samples on ``points`` and the paper schedule's parameters for them; ``varied``: a
+    sun colour, sky, specular and displacement of some size, so that every gradient is."""
+    from sunstage import photometric_adam
+
+    n, m = points.shape[:2]
+    unit = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0]), (n, m, 3))
+    uv = jnp.asarray(np.random.default_rng(1).uniform(0.1, 0.9, (n, m, 2)), jnp.float32)
+    samples = photometric.Samples(
+        color=jnp.full((n, m, 3), 0.3), uv=uv if varied else jnp.full((n, m, 2), 0.5),
+        normal=points / 0.08, dp_du=unit, dp_dv=unit, view=unit, points=points,
+        region=jnp.zeros((n, m), jnp.int32), weight=jnp.ones((n, m)),
+    )  # fmt: skip
+    texel = jnp.linspace(0.0, 1.0, 16 * 16).reshape(16, 16)
+    params = photometric_adam.PaperParams(
+        albedo=jnp.full((16, 16, 3), 0.4), k_s=jnp.full(1, 0.2 if varied else 0.0),
+        shininess=jnp.full(1, 16.0), sun_direction=jnp.asarray([0.0, 0.8, 0.6]),
+        log_sun_rgb=jnp.asarray([0.1, 0.0, -0.1]) if varied else jnp.zeros(3),
+        sky_sh=jnp.full((9, 3), 0.1 if varied else 0.0),
+        displacement_mm=0.5 * texel * texel if varied else jnp.zeros((16, 16)),
+        log_exposure=jnp.linspace(-0.1, 0.1, n) if varied else jnp.zeros(n),
+    )  # fmt: skip
+    return samples, params
+
+
 def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
     """The Adam epoch redoes a step whose shadows had holes; its cost says when they had."""
     from sunstage import photometric_adam
 
     verts, faces, points = _frames()
-    n, m = points.shape[:2]
-    unit = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0]), (n, m, 3))
-    samples = photometric.Samples(
-        color=jnp.full((n, m, 3), 0.3), uv=jnp.full((n, m, 2), 0.5), normal=points / 0.08,
-        dp_du=unit, dp_dv=unit, view=unit, points=points,
-        region=jnp.zeros((n, m), jnp.int32), weight=jnp.ones((n, m)),
-    )  # fmt: skip
-    params = photometric_adam.PaperParams(
-        albedo=jnp.full((16, 16, 3), 0.4), k_s=jnp.zeros(1), shininess=jnp.full(1, 16.0),
-        sun_direction=jnp.asarray([0.0, 0.8, 0.6]), log_sun_rgb=jnp.zeros(3),
-        sky_sh=jnp.zeros((9, 3)), displacement_mm=jnp.zeros((16, 16)), log_exposure=jnp.zeros(n),
-    )  # fmt: skip
+    samples, params = _paper_case(verts, points)
     config = PhotometricConfig(shadow_resolution=64)
     args = (params, samples, jnp.asarray(verts), jnp.asarray(faces), samples.weight, config)
     enough = int(photometric._max_frame_shadow_need(jnp.asarray(verts), jnp.asarray(faces),
@@ -99,3 +113,58 @@ def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
     short_cost, short = photometric_adam._loss(*args, 256)
     assert not bool(overflow) and bool(short)
     assert np.isfinite(float(cost)) and float(short_cost) != float(cost)
+
+
+def test_the_paper_schedules_frames_in_groups_add_up_to_the_whole_batch(monkeypatch):
+    """An epoch's frames run in groups side by side (three frames in two groups, the last
+    padded): their costs and gradients are those of all three in one call, and the epoch
+    reports that cost plus the regulariser's."""
+    import jax
+    import optax
+
+    from sunstage import photometric_adam
+
+    verts, faces, points = _frames()
+    verts = np.concatenate([verts, verts[:1] + np.float32([0.0, 0.01, 0.0])])
+    points = jnp.concatenate([points, points[:1] + jnp.asarray([[[0.0, 0.01, 0.0]]])])
+    samples, params = _paper_case(verts, points, varied=True)
+    config = PhotometricConfig(shadow_resolution=64)
+    verts, faces = jnp.asarray(verts), jnp.asarray(faces)
+    tiles = int(photometric._max_frame_shadow_need(verts, faces, params.sun_direction, 64))
+    count = jnp.sum(samples.weight)
+    # The reference is compiled too: the same program's shadow depths eager and compiled
+    # differ in the last bits, and a soft shadow edge turns that into 0.3% of this cost.
+    (whole, _), want = photometric_adam._frames_gradient(
+        params, samples, verts, faces, samples.weight, jnp.arange(3, dtype=jnp.int32),
+        jnp.ones(3, bool), count, config, tiles,
+    )  # fmt: skip
+
+    def group(indices, live):
+        return photometric_adam._frames_gradient(params, samples, verts, faces, samples.weight,
+                                                 jnp.asarray(indices), jnp.asarray(live),
+                                                 count, config, tiles)  # fmt: skip
+
+    groups = [group(indices, live) for indices, live in threads.groups(3, 2)]
+    assert len(groups) == 2
+    total, got = 0.0, jax.tree.map(jnp.zeros_like, want)
+    for (cost, overflow), grad in groups:
+        assert not bool(overflow)
+        total = total + cost
+        got = jax.tree.map(jnp.add, got, grad)
+    np.testing.assert_allclose(float(total), float(whole), rtol=1e-5)
+    for name in ("albedo", "k_s", "sun_direction", "log_sun_rgb", "sky_sh", "displacement_mm",
+                 "log_exposure"):  # fmt: skip
+        expected = np.asarray(getattr(want, name))
+        assert np.abs(expected).max() > 0, name  # every block's gradient is tested
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), expected, rtol=1e-4,
+                                   atol=1e-5 * np.abs(expected).max(), err_msg=name)  # fmt: skip
+    monkeypatch.setattr(threads, "cpu_parts", lambda count: 2)
+    rates = jax.tree.map(lambda leaf: jnp.full_like(leaf, 1e-3), params)
+    _, _, loss, overflow = photometric_adam._epoch(
+        params, optax.scale_by_adam().init(params), rates, samples, verts, faces,
+        samples.weight, count, jnp.ones(3, bool), config, tiles,
+    )  # fmt: skip
+    assert not overflow
+    regulariser = photometric_adam._regulariser(params, config)
+    assert float(regulariser) > 1e-4 * float(whole)  # far above the tolerance below
+    np.testing.assert_allclose(float(loss), float(whole + regulariser), rtol=1e-5)

@@ -56,8 +56,9 @@ def test_the_paper_schedule_lowers_the_cost_and_resumes_where_it_stopped(
             progress=lambda name, step, cost: messages.append((name, step)),
         )  # fmt: skip
     # One compilation of the epoch serves the first epoch, the rest and the resumed run
-    # (3 when the starting specular was weakly typed).
-    assert compiled["_epoch"] == 1
+    # (3 when the starting specular was weakly typed): the frames' gradient (jitted as
+    # `_frames_cost`) once for every group of frames, and the step.
+    assert compiled["_frames_cost"] == 1 and compiled["_adam_step"] == 1
     assert ("resumed the paper schedule at epoch 20", None) in messages
     steps = [step for name, step in messages if step is not None]
     assert steps[0] == 21 and steps[-1] == 40
