@@ -910,8 +910,8 @@ def _mask_blocks(frames_flat, face_flat, indices, live, masks, model, config: Co
 @eqx.filter_jit
 def _damped_step(frames_flat, face_flat, blocks, damping, frame_free, face_free):
     """Return the Levenberg-Marquardt step's new ``(frames, face)``, solved exactly by Schur
-    complement: the per-frame blocks are eliminated first (vmapped Cholesky of ~58x58
-    blocks), leaving an (S x S) system in the ~80 shared unknowns."""
+    complement: the per-frame blocks are eliminated first (a Cholesky factor of each ~58x58
+    block), leaving an (S x S) system in the ~80 shared unknowns."""
     a, b, c, g_x, g_s = blocks
     # Frozen parameters: zero rows and columns, so their step is zero.
     a = a * frame_free[None, :, None] * frame_free[None, None, :]
@@ -924,13 +924,17 @@ def _damped_step(frames_flat, face_flat, blocks, damping, frame_free, face_free)
     a = a + damping * (a * eye_x[None] + 1e-6 * eye_x[None])
     eye_s = jnp.eye(c.shape[0], dtype=c.dtype)
     c = c + damping * (c * eye_s + 1e-6 * eye_s)
-    a_factor = jax.vmap(lambda m: jax.scipy.linalg.cho_factor(m)[0])(a)
 
-    def a_solve(factor, rhs):
-        return jax.scipy.linalg.cho_solve((factor, False), rhs)
+    def frame_solves(frame):
+        a_f, b_f, g_f = frame
+        factor = (jax.scipy.linalg.cho_factor(a_f)[0], False)
+        return jax.scipy.linalg.cho_solve(factor, b_f), jax.scipy.linalg.cho_solve(factor, g_f)
 
-    a_inv_b = jax.vmap(a_solve)(a_factor, b)  # (N, P, S)
-    a_inv_g = jax.vmap(a_solve)(a_factor, g_x)  # (N, P)
+    # One frame at a time, not vmapped: jaxlib 0.10 splits a batched Cholesky or triangular
+    # solve over XLA's intra-op threads and waits for the parts, and when every such thread
+    # waits so the process hangs (it did, here, on two cores); a lone matrix it solves
+    # in the calling thread (tests/sunstage/test_threads.py).
+    a_inv_b, a_inv_g = jax.lax.map(frame_solves, (a, b, g_x))  # (N, P, S), (N, P)
     schur = c - jnp.einsum("npi,npj->ij", b, a_inv_b)
     rhs = g_s - jnp.einsum("npi,np->i", b, a_inv_g)
     delta_s = -jnp.linalg.solve(schur, rhs)

@@ -38,47 +38,47 @@ def test_one_group_per_core_at_most_the_items():
 
 
 # Runs in a fresh process, so that a hang ends this test and not the suite.
-_SOLVES_IN_GROUPS = """
-import jax
+_SCHUR_STEPS_IN_GROUPS = """
+import jax.numpy as jnp
 import numpy as np
 
 from sunstage import threads
+from sunstage.coarse import _damped_step
 
-# The coarse fit's Schur step: a Cholesky solve per frame of its 58 pose and expression
-# unknowns against the 81 shared ones, 200 frames to a group.
-frames, per_frame, shared = 400, 58, 81
+# The standard capture's blocks: 58 pose and expression unknowns per frame, 81 shared.
+frames, per_frame, shared = 200, 58, 81
 rng = np.random.default_rng(0)
-rows = rng.normal(size=(frames, per_frame, per_frame)).astype(np.float32)
-a = rows @ np.swapaxes(rows, 1, 2) + per_frame * np.eye(per_frame, dtype=np.float32)
-b = rng.normal(size=(frames, per_frame, shared)).astype(np.float32)
-
-
-@jax.jit
-def solve(a, b):
-    factor = jax.vmap(lambda m: jax.scipy.linalg.cho_factor(m)[0])(a)
-    return jax.vmap(lambda f, rhs: jax.scipy.linalg.cho_solve((f, False), rhs))(factor, b)
+rows = rng.normal(size=(frames, 2 * per_frame, per_frame)).astype(np.float32)
+a = jnp.asarray(np.swapaxes(rows, 1, 2) @ rows)
+b = jnp.asarray(rng.normal(size=(frames, per_frame, shared)).astype(np.float32))
+c = jnp.asarray(1e4 * np.eye(shared, dtype=np.float32))
+g_x = jnp.asarray(rng.normal(size=(frames, per_frame)).astype(np.float32))
+g_s = jnp.asarray(rng.normal(size=shared).astype(np.float32))
+start = (jnp.zeros((frames, per_frame)), jnp.zeros(shared))
+free = (jnp.ones(per_frame), jnp.ones(shared))
 
 
 def group(indices, live):
     for _ in range(STEPS):
-        assert np.isfinite(np.asarray(solve(a[indices], b[indices]))).all()
+        step = _damped_step(*start, (a, b, c, g_x, g_s), jnp.float32(1e-3), *free)
+        assert np.isfinite(np.asarray(step[1])).all()
 
 
-threads.map_groups(group, frames, parts=2)
+threads.map_groups(group, 2, parts=2)
 """
 
 
-def test_batched_solves_in_groups_side_by_side_never_hang(tmp_path):
-    # jaxlib 0.10's batched Cholesky and triangular solves hand parts of a batch to XLA's
-    # intra-op threads and wait for them: when all those threads are waiting so, nothing
-    # runs the parts, and a default fit hung on two cores (pyproject.toml excludes 0.10).
-    # With jaxlib 0.10.2 this script hung in 6 runs of 6 (40 s each); with 0.9.2 it ends in 20 s.
+def test_the_coarse_schur_step_in_groups_side_by_side_never_hangs(tmp_path):
+    # jaxlib 0.10 splits a batched Cholesky or triangular solve over XLA's intra-op threads
+    # and waits for the parts: when all those threads wait so, nothing runs the parts. A
+    # default fit hung so on two cores. With the step's solves vmapped (569b500) this
+    # script hung in 5 runs of 6 on jaxlib 0.10.2; a frame at a time, it ends in 25 s.
     import subprocess
     import sys
 
-    script = tmp_path / "solves.py"
-    script.write_text(_SOLVES_IN_GROUPS.replace("STEPS", "600"))
+    script = tmp_path / "steps.py"
+    script.write_text(_SCHUR_STEPS_IN_GROUPS.replace("STEPS", "300"))
     try:
-        subprocess.run([sys.executable, str(script)], check=True, timeout=150)
+        subprocess.run([sys.executable, str(script)], check=True, timeout=120)
     except subprocess.TimeoutExpired:
-        pytest.fail("2 x 600 batched Cholesky solves did not end in 150 s: they deadlock")
+        pytest.fail("2 x 300 Schur-complement steps did not end in 120 s: the solves deadlock")
