@@ -26,9 +26,9 @@ and the skin IoU from 0.92 to 0.98; a step takes about 2 s on this 2-core CPU (3
 the frames in one group), and the whole coarse fit about 70 s with compilation.
 
 ``solver.method = "adam"`` (the ``paper`` config) instead runs full-batch Adam on the same
-cost (:func:`_total_cost`), for comparison with the paper's schedule; its silhouette term
-runs in the same groups of frames (an epoch of the standard capture: 1.4 s median in one
-group, 1.0 s in two, five runs each, 2026-12-25).
+cost (:func:`_landmark_cost` plus :func:`_mask_cost`), for comparison with the paper's
+schedule; its silhouette term runs in the same groups of frames (an epoch of the standard
+capture: 1.4 s median in one group, 1.0 s in two, five runs each, 2026-12-25).
 
 Initialisation is per-frame PnP (``cv2.solvePnP``) of the mean shape's landmarks, with the
 scale set from an inter-ocular distance prior. Residuals: robust (pseudo-Huber) landmark
@@ -739,19 +739,6 @@ def _mask_cost(frames_flat, face_flat, indices, live, masks, model, config: Coar
     return jnp.sum(jnp.where(live, costs, 0.0))
 
 
-@eqx.filter_jit
-def _total_cost(frames_flat, face_flat, scale_centre, model, observations, masks,
-                config: CoarseConfig, max_tiles: int):  # fmt: skip
-    """Return the same cost Levenberg-Marquardt minimises, as one differentiable function
-    of all parameters: what the Adam path descends (in parts, :func:`_adam`)."""
-    cost = _landmark_cost(frames_flat, face_flat, scale_centre, model, observations, config)
-    if masks is None:
-        return cost
-    count = frames_flat.shape[0]
-    return cost + _mask_cost(frames_flat, face_flat, jnp.arange(count, dtype=jnp.int32),
-                             jnp.ones(count, bool), masks, model, config, max_tiles)  # fmt: skip
-
-
 def _flat_landmark_cost(flat, scale_centre, model, observations, config):
     return _landmark_cost(flat[0], flat[1], scale_centre, model, observations, config)
 
@@ -787,7 +774,8 @@ def _adam(params: CoarseParams, mask, model, observations, config: CoarseConfig,
           masks, progress=None):  # fmt: skip
     """Return ``(params, steps, cost)`` after ``solver.max_steps`` full-batch Adam steps
     with per-parameter learning rates (``config.adam``), on the cost of
-    :func:`_total_cost`, its gradient in parts (:func:`_adam_update`)."""
+    :func:`_landmark_cost` and :func:`_mask_cost`, its gradient in parts
+    (:func:`_adam_update`)."""
     rates = config.adam
     frame_rates = _flat_frames(
         FrameParams(

@@ -548,8 +548,7 @@ def solve_light(samples, normal, albedo_px, k_s_px, shininess_px, visibility, ex
 
 def _coloured_sun(gram, rhs, ridge):
     """Per channel c, unknowns [E_c, L_kc]: return ``(sun_rgb (3,), sky_sh (9, 3))``."""
-    # A channel at a time: jaxlib 0.10's batched solves can deadlock (``coarse._damped_step``).
-    x = jax.lax.map(lambda system: jnp.linalg.solve(*system), (gram + ridge, rhs))  # (3, 10)
+    x = jnp.linalg.solve(gram + ridge, rhs[..., None])[..., 0]  # (3, 10)
     return x[:, 0], x[:, 1:].T
 
 

@@ -133,17 +133,6 @@ def _regulariser(params: PaperParams, config: PhotometricConfig):
             + config.displacement_magnitude * jnp.mean(d * d))  # fmt: skip
 
 
-def _loss(params: PaperParams, samples, verts, faces, weight, config: PhotometricConfig,
-          max_tiles: int):  # fmt: skip
-    """Return ``(cost, overflow)`` of the whole batch in one call: what an epoch descends
-    (:func:`_frames_cost` of every frame plus :func:`_regulariser`)."""
-    count = weight.shape[0]
-    cost, overflow = _frames_cost(params, samples, verts, faces, weight,
-                                  jnp.arange(count, dtype=jnp.int32), jnp.ones(count, bool),
-                                  jnp.maximum(jnp.sum(weight), 1.0), config, max_tiles)  # fmt: skip
-    return cost + _regulariser(params, config), overflow
-
-
 # One group of frames' cost and gradient: the epoch's frames run in groups side by side on
 # the CPU's cores (sunstage.threads), as the default solver's per-frame passes do, so that
 # the comparison of the two schedules is about the optimiser, not about the cores used.

@@ -534,6 +534,18 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
         )
 
 
+def _total_cost(frames, face, centre, model, observations, masks, config, max_tiles):
+    """The cost of every term in one call: what Levenberg-Marquardt minimises and the Adam
+    path descends in parts."""
+    from sunstage.coarse import _landmark_cost, _mask_cost
+
+    count = frames.shape[0]
+    every = jnp.arange(count, dtype=jnp.int32)
+    return _landmark_cost(frames, face, centre, model, observations, config) + _mask_cost(
+        frames, face, every, jnp.ones(count, bool), masks, model, config, max_tiles
+    )
+
+
 def test_the_adam_paths_cost_has_the_same_hairline_term_as_levenberg_marquardt(model):
     """``_total_cost`` (what the paper schedule's Adam differentiates) and the normal
     equations' cost agree with the hairline term on, and the term adds to it."""
@@ -542,7 +554,6 @@ def test_the_adam_paths_cost_has_the_same_hairline_term_as_levenberg_marquardt(m
         _flat_shared,
         _normal_equations,
         _tile_budget,
-        _total_cost,
     )
 
     truth, cameras, _, observed = _hairline_case(model)
@@ -574,7 +585,6 @@ def test_the_adam_paths_gradient_in_parts_is_the_whole_costs(model):
         _landmark_gradient,
         _mask_gradient,
         _tile_budget,
-        _total_cost,
     )
 
     truth, cameras, _, observed = _hairline_case(model)

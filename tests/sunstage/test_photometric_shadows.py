@@ -109,8 +109,15 @@ def test_the_paper_schedules_cost_reports_a_shadow_budget_too_small():
     args = (params, samples, jnp.asarray(verts), jnp.asarray(faces), samples.weight, config)
     enough = int(photometric._max_frame_shadow_need(jnp.asarray(verts), jnp.asarray(faces),
                                                     params.sun_direction, 64))  # fmt: skip
-    cost, overflow = photometric_adam._loss(*args, enough)
-    short_cost, short = photometric_adam._loss(*args, 256)
+
+    def whole_batch(*args):  # every frame in one call
+        count = samples.weight.shape[0]
+        every = jnp.arange(count, dtype=jnp.int32)
+        return photometric_adam._frames_cost(*args[:5], every, jnp.ones(count, bool),
+                                             jnp.sum(samples.weight), *args[5:])  # fmt: skip
+
+    cost, overflow = whole_batch(*args, enough)
+    short_cost, short = whole_batch(*args, 256)
     assert not bool(overflow) and bool(short)
     assert np.isfinite(float(cost)) and float(short_cost) != float(cost)
 
