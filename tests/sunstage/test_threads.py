@@ -45,8 +45,9 @@ import numpy as np
 from sunstage import threads
 from sunstage.coarse import _damped_step
 
-# The standard capture's blocks: 58 pose and expression unknowns per frame, 81 shared.
-frames, per_frame, shared = 200, 58, 81
+# The standard capture's blocks (58 pose and expression unknowns per frame, 81 shared), for
+# half its 200 frames.
+frames, per_frame, shared = 100, 58, 81
 rng = np.random.default_rng(0)
 rows = rng.normal(size=(frames, 2 * per_frame, per_frame)).astype(np.float32)
 a = jnp.asarray(np.swapaxes(rows, 1, 2) @ rows)
@@ -69,16 +70,20 @@ threads.map_groups(group, 2, parts=2)
 
 
 def test_the_coarse_schur_step_in_groups_side_by_side_never_hangs(tmp_path):
-    # jaxlib 0.10 splits a batched Cholesky or triangular solve over XLA's intra-op threads
-    # and waits for the parts: when all those threads wait so, nothing runs the parts. A
-    # default fit hung so on two cores. With the step's solves vmapped (569b500) this
-    # script hung in 5 runs of 6 on jaxlib 0.10.2; a frame at a time, it ends in 25 s.
+    # jaxlib 0.10 splits a batched Cholesky or triangular solve over XLA's intra-op threads and
+    # waits for the parts: when all those threads wait so, nothing runs the parts. A default fit
+    # hung so on two cores. With the step's solves vmapped (569b500) this script hung in 4 runs
+    # of 6 on jaxlib 0.10.2 (in 5 of 6 with all 200 frames, which took 25-40 s); a frame at a
+    # time, it ends in 9-11 s. jaxlib only splits a batch above a size: in a plain-JAX loop like
+    # this one, two threads each solving 20 Cholesky factors of 58x58 (or 100 of 28x28) hung in
+    # 2 runs of 2, 8 of 58x58 or 50 of 28x28 in none; the fits' other batched solves (a few
+    # 10x10 and 28x28 light solves) are far below it.
     import subprocess
     import sys
 
     script = tmp_path / "steps.py"
     script.write_text(_SCHUR_STEPS_IN_GROUPS.replace("STEPS", "300"))
     try:
-        subprocess.run([sys.executable, str(script)], check=True, timeout=120)
+        subprocess.run([sys.executable, str(script)], check=True, timeout=90)
     except subprocess.TimeoutExpired:
-        pytest.fail("2 x 300 Schur-complement steps did not end in 120 s: the solves deadlock")
+        pytest.fail("2 x 300 Schur-complement steps did not end in 90 s: the solves deadlock")
