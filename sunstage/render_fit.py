@@ -385,24 +385,33 @@ class FitRenderer:
         camera = self._shaded(camera)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         rgb = np.asarray(rgb, np.float32).reshape(-1, 3)
-        # Pad the lights to a multiple of LIGHT_BLOCK and render only the real ones: every
-        # light count up to the block (none, a sun, a softened sun, a sampled sky) shares
-        # one compilation, and a padded light costs nothing.
+        # The lights go in blocks of LIGHT_BLOCK, the last padded, and only the real ones
+        # are rendered: every light count (none, a sun, a softened sun, a sampled sky, a
+        # 512-cell map) shares one compilation, and a padded light costs nothing. The
+        # blocks' images add (each light is shaded on its own; the sky goes with the
+        # first), and every block covers the same pixels.
         count = directions.shape[0]
-        pad = -(-max(count, 1) // LIGHT_BLOCK) * LIGHT_BLOCK - count
-        padded = np.concatenate([directions, np.tile([[0.0, 1.0, 0.0]], (pad, 1))])
-        result, _ = self._call(
-            _RENDER,
-            camera,
-            jnp.asarray(verts, jnp.float32),
-            jnp.asarray(padded, jnp.float32),
-            jnp.asarray(np.concatenate([rgb, np.zeros((pad, 3))]), jnp.float32),
-            jnp.asarray(sky_sh, jnp.float32),
-            jnp.asarray(count, jnp.int32),
-            lights=jnp.asarray(directions, jnp.float32),
-            resolution=resolution,
-        )
-        return self._filtered(np.asarray(result.image)), self._filtered(np.asarray(result.alpha))
+        image = alpha = None
+        verts = jnp.asarray(verts, jnp.float32)
+        for start in range(0, max(count, 1), LIGHT_BLOCK):
+            block = directions[start : start + LIGHT_BLOCK]
+            block_rgb = rgb[start : start + LIGHT_BLOCK]
+            pad = LIGHT_BLOCK - block.shape[0]
+            result, _ = self._call(
+                _RENDER,
+                camera,
+                verts,
+                jnp.asarray(np.concatenate([block, np.tile([[0.0, 1.0, 0.0]], (pad, 1))]),
+                            jnp.float32),
+                jnp.asarray(np.concatenate([block_rgb, np.zeros((pad, 3))]), jnp.float32),
+                jnp.asarray(sky_sh if start == 0 else np.zeros((9, 3)), jnp.float32),
+                jnp.asarray(block.shape[0], jnp.int32),
+                lights=jnp.asarray(block, jnp.float32),
+                resolution=resolution,
+            )  # fmt: skip
+            image = result.image if image is None else image + result.image
+            alpha = result.alpha if alpha is None else alpha
+        return self._filtered(np.asarray(image)), self._filtered(np.asarray(alpha))
 
     def olat(self, camera, verts, directions, *, chunk: int = OLAT_CHUNK):
         """Yield ``(start, images (C, H, W, 3))`` for chunks of the lights ``(L, 3)``, each

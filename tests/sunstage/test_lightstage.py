@@ -94,9 +94,16 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
         together = renderer.render(camera, verts, lights, rgb, sky)[0]
         alone = [renderer.render(camera, verts, lights[k], rgb[k], sky)[0] for k in range(5)]
         none = renderer.render(camera, verts, lights[:0], rgb[:0], sky)[0]
+        # More lights than a block: the blocks' images add, through the same compilation.
+        many = np.repeat(lights, 14, axis=0)  # 70
+        many_rgb = np.repeat(rgb, 14, axis=0) / 14
+        many_image, many_alpha = renderer.render(camera, verts, many, many_rgb, sky)
     assert compiled["render_lights"] == 1
-    assert len(lights) < render_fit.LIGHT_BLOCK and np.all(none == 0) and together.max() > 0.1
+    assert len(lights) < render_fit.LIGHT_BLOCK < len(many)
+    assert np.all(none == 0) and together.max() > 0.1
     np.testing.assert_allclose(together, np.sum(alone, axis=0), atol=1e-5)
+    np.testing.assert_allclose(many_image, together, atol=1e-5)
+    assert many_alpha.max() > 0.99
 
 
 def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, caplog, monkeypatch):
