@@ -599,13 +599,12 @@ def test_the_adam_paths_gradient_in_parts_is_the_whole_costs(model):
             flat[0], flat[1], centre, model, observations, masks, config, tiles)
     ))  # fmt: skip
     want_cost, want = whole(flat, model, observations, observed)
-    parts = [
-        _landmark_gradient(flat, centre, model, observations, config),
-        _mask_gradient(flat, jnp.asarray([0], jnp.int32), jnp.asarray([True]), observed, model,
-                       config, tiles),
-        # Padding repeats the last frame and must cost nothing.
-        _mask_gradient(flat, jnp.asarray([1, 1], jnp.int32), jnp.asarray([True, False]),
-                       observed, model, config, tiles),
+    # Groups of one size (one compilation, as threads.groups makes them), each padded with
+    # a repeat of its frame that must cost nothing.
+    parts = [_landmark_gradient(flat, centre, model, observations, config)] + [
+        _mask_gradient(flat, jnp.asarray([frame, frame], jnp.int32), jnp.asarray([True, False]),
+                       observed, model, config, tiles)
+        for frame in (0, 1)
     ]  # fmt: skip
     assert all(float(cost) > 1.0 for cost, _ in parts)  # every part has a say
     got = jax.tree.map(lambda *grads: sum(grads), *(grad for _, grad in parts))
