@@ -40,7 +40,7 @@ OLAT_CHUNK = 8
 # nominal stability seed 3) relit 25.4 dB against its Mitsuba images with 1, 26.8 with 2
 # and 27.0 with 3.
 SUPERSAMPLE = 2
-# Lights per compiled render: ``FitRenderer.render`` pads to a multiple of it.
+# Lights per compiled render: ``FitRenderer.render`` renders any count in blocks of it.
 LIGHT_BLOCK = 64
 # Directions over the whole sphere at which a renderer first measures its shadow maps' tile
 # needs, so that its shadow budget covers any light from the start. Sized to the light
