@@ -119,20 +119,25 @@ def test_an_interrupted_fit_resumes_to_the_same_result(sunny, model, tmp_path):
     )
 
 
-def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, model, tmp_path):
+def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, model, tmp_path,
+                                                                      capsys):  # fmt: skip
     """``sunstage fit`` killed (SIGKILL) during the photometric stage, then run again.
 
     The coarse stage is the capture's true one, which the command reuses: this is a test of
-    the photometric stage's resuming (the demo's test runs both stages)."""
+    the photometric stage's resuming (the demo's test runs both stages). The second run is
+    this process's: it resumes from what the killed one left, with this module's
+    compilations (a second process compiled every program under the persistent cache's
+    threshold and traced every step again)."""
     import shutil
 
     from sunstage.truth_fit import write_truth_fit
 
     config_file = tmp_path / "small.toml"
-    # SMALL, as the in-process fits of this module run it: the two runs read those fits'
-    # compilations from the suite's cache (jax_compilation_cache_dir, in tests/conftest.py)
-    # instead of compiling them again, and never write to it (a write of a process being
-    # killed could be left cut short). What is tested is the resuming and the outputs.
+    # SMALL, as the in-process fits of this module run it: the run to be killed reads those
+    # fits' compilations from the suite's cache (jax_compilation_cache_dir, in
+    # tests/conftest.py) instead of compiling them again, and never writes to it (a write of
+    # a process being killed could be left cut short); the second run has them in memory.
+    # What is tested is the resuming and the outputs.
     config = SMALL
     environment = {**os.environ, **cache_reader_environment()}
     from sunstage.config import FitConfig, to_toml
@@ -172,9 +177,12 @@ def test_fit_command_writes_fit_json_maps_mesh_and_resumes_after_a_kill(sunny, m
         if process.poll() is None:
             process.kill()
     assert (out / "coarse" / "params.npz").exists() and checkpoint.exists()
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=environment)
-    assert result.returncode == 0, result.stderr
-    assert "reusing" in result.stderr and "resumed after texture level" in result.stderr
+    from sunstage.cli import main
+
+    capsys.readouterr()
+    assert main(command[3:]) == 0
+    stderr = capsys.readouterr().err
+    assert "reusing" in stderr and "resumed after texture level" in stderr
     record = json.loads((out / "fit.json").read_text())
     assert len(record["lighting"]["sun_direction"]) == 3 and len(record["lighting"]["sun_rgb"]) == 3
     assert set(record["diagnostics"]["flags"]) <= set(photometric.FLAGS)
