@@ -486,6 +486,8 @@ def _hairline_case(model):
 def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model):
     """The hairline blocks (the residuals' uv derivative chained with the vertex Jacobian)
     against jacfwd of the residuals through the posed vertices, visibility held."""
+    import equinox as eqx
+
     from sunstage.coarse import (
         _coverage,
         _flat_frames,
@@ -508,21 +510,31 @@ def test_hairline_normal_equations_match_forward_mode_through_the_vertices(model
     config = CoarseConfig(hairline_weight=2.0)
     tiles = _tile_budget(model, frames, shared, observed.cameras)
     distance = observed.skin_distance[0]
-    pos_h, fragments, _, _ = _coverage(frames[0], shared, camera, observed.neighbors, model, tiles)
-    cost, (a, b, c, g_x, g_s) = _hairline_terms(
-        pos_h, fragments, distance, observed.hairline, observed.bases, model, frames[0], shared,
-        camera, config,
-    )  # fmt: skip
+
+    # Both sides compiled, the arrays passed in: eager, the renderer's every operation is a
+    # dispatch of its own (the test took 16.5 s so alone, 6.9 s jitted).
+    @eqx.filter_jit
+    def blocks(x, s, model, observed, camera, distance):
+        pos_h, fragments, _, _ = _coverage(x, s, camera, observed.neighbors, model, tiles)
+        cost, terms = _hairline_terms(pos_h, fragments, distance, observed.hairline,
+                                      observed.bases, model, x, s, camera, config)  # fmt: skip
+        return pos_h, fragments, cost, terms
+
+    @eqx.filter_jit
+    def linearised(x, s, model, observed, camera, depth, fragments, distance):
+        def residual(x, s):
+            posed = _posed_vertices(model, _unflat_face(s), x)
+            points = with_focal(camera, _unflat_camera(s)).project(posed)[0][observed.hairline]
+            uv = points[:, :2] / points[:, 2:]
+            return _hairline_residuals(uv, depth, fragments, distance, config)
+
+        return residual(x, s), jax.jacfwd(residual, argnums=(0, 1))(x, s)
+
+    pos_h, fragments, cost, (a, b, c, g_x, g_s) = blocks(frames[0], shared, model, observed,
+                                                         camera, distance)  # fmt: skip
     depth = pos_h[observed.hairline, 2]
-
-    def residual(x, s):
-        posed = _posed_vertices(model, _unflat_face(s), x)
-        points = with_focal(camera, _unflat_camera(s)).project(posed)[0][observed.hairline]
-        uv = points[:, :2] / points[:, 2:]
-        return _hairline_residuals(uv, depth, fragments, distance, config)
-
-    r = residual(frames[0], shared)
-    jac_x, jac_s = jax.jacfwd(residual, argnums=(0, 1))(frames[0], shared)
+    r, (jac_x, jac_s) = linearised(frames[0], shared, model, observed, camera, depth, fragments,
+                                   distance)  # fmt: skip
     expected = (jac_x.T @ jac_x, jac_x.T @ jac_s, jac_s.T @ jac_s, jac_x.T @ r, jac_s.T @ r)
     visible = int(jnp.sum(r != 0))
     assert 10 < visible < observed.hairline.shape[0]  # the far side's vertices are hidden
