@@ -391,27 +391,27 @@ class FitRenderer:
         # blocks' images add (each light is shaded on its own; the sky goes with the
         # first), and every block covers the same pixels.
         count = directions.shape[0]
-        image = alpha = None
         verts = jnp.asarray(verts, jnp.float32)
+        renders = []
         for start in range(0, max(count, 1), LIGHT_BLOCK):
             block = directions[start : start + LIGHT_BLOCK]
-            block_rgb = rgb[start : start + LIGHT_BLOCK]
             pad = LIGHT_BLOCK - block.shape[0]
-            result, _ = self._call(
+            block_render, _ = self._call(
                 _RENDER,
                 camera,
                 verts,
                 jnp.asarray(np.concatenate([block, np.tile([[0.0, 1.0, 0.0]], (pad, 1))]),
                             jnp.float32),
-                jnp.asarray(np.concatenate([block_rgb, np.zeros((pad, 3))]), jnp.float32),
+                jnp.asarray(np.concatenate([rgb[start : start + LIGHT_BLOCK],
+                                            np.zeros((pad, 3))]), jnp.float32),
                 jnp.asarray(sky_sh if start == 0 else np.zeros((9, 3)), jnp.float32),
                 jnp.asarray(block.shape[0], jnp.int32),
                 lights=jnp.asarray(block, jnp.float32),
                 resolution=resolution,
             )  # fmt: skip
-            image = result.image if image is None else image + result.image
-            alpha = result.alpha if alpha is None else alpha
-        return self._filtered(np.asarray(image)), self._filtered(np.asarray(alpha))
+            renders.append(block_render)
+        image = sum(block_render.image for block_render in renders)
+        return self._filtered(np.asarray(image)), self._filtered(np.asarray(renders[0].alpha))
 
     def olat(self, camera, verts, directions, *, chunk: int = OLAT_CHUNK):
         """Yield ``(start, images (C, H, W, 3))`` for chunks of the lights ``(L, 3)``, each

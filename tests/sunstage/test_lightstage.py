@@ -91,7 +91,7 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     with compilations(caplog) as compiled:
         renderer.render(camera, verts, fewest, rgb[0], sky)
         renderer.render(camera, verts, most, rgb[0], sky)
-        together = renderer.render(camera, verts, lights, rgb, sky)[0]
+        together, together_alpha = renderer.render(camera, verts, lights, rgb, sky)
         alone = [renderer.render(camera, verts, lights[k], rgb[k], sky)[0] for k in range(5)]
         none = renderer.render(camera, verts, lights[:0], rgb[:0], sky)[0]
         # More lights than a block: the blocks' images add, through the same compilation.
@@ -103,7 +103,7 @@ def test_light_counts_share_one_compiled_render_of_only_their_lights(fit_dir, ca
     assert np.all(none == 0) and together.max() > 0.1
     np.testing.assert_allclose(together, np.sum(alone, axis=0), atol=1e-5)
     np.testing.assert_allclose(many_image, together, atol=1e-5)
-    assert many_alpha.max() > 0.99
+    np.testing.assert_array_equal(many_alpha, together_alpha)  # the same pixels covered
 
 
 def test_renderers_of_one_view_size_share_its_budget_and_compilation(fit_dir, caplog, monkeypatch):

@@ -74,8 +74,8 @@ def test_the_coarse_schur_step_in_groups_side_by_side_never_hangs(tmp_path):
     # waits for the parts: when all those threads wait so, nothing runs the parts. A default fit
     # hung so on two cores. With the step's solves vmapped (569b500) this script hung in 4 runs
     # of 6 on jaxlib 0.10.2 (in 5 of 6 with all 200 frames, which took 25-40 s); a frame at a
-    # time, it ends in 9-11 s. jaxlib only splits a batch above a size: in a plain-JAX loop like
-    # this one, two threads each solving 20 Cholesky factors of 58x58 (or 100 of 28x28) hung in
+    # time, it ends in 9-11 s. jaxlib only splits a batch above a size: in a plain-JAX loop of
+    # such solves, two threads each solving 20 Cholesky factors of 58x58 (or 100 of 28x28) hung in
     # 2 runs of 2, 8 of 58x58 or 50 of 28x28 in none; the fits' other batched solves (a few
     # 10x10 and 28x28 light solves) are far below it.
     import subprocess
