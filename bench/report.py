@@ -84,6 +84,18 @@ def _speed_accuracy(result: dict) -> list[str]:
         f"{result['default_minus_paper_relight_psnr']:+.2f} dB against the shortened paper "
         "run's.",
     ]
+    # Results written before every config ran warm too have no per-fit ratios.
+    if "paper_over_time" in result:
+        fastest = result["fastest_at_paper_psnr"]
+        lines += [
+            "",
+            "The paper's time over each fit's: "
+            + ", ".join(f"{name} {ratio}×" for name, ratio in result["paper_over_time"].items())
+            + ". "
+            + ("No fit relit as well as the shortened paper run." if fastest is None else
+               f"The fastest that relit at least as well as the shortened paper run: "
+               f"{fastest['config']}, {fastest['paper_over_time']}× less time."),
+        ]  # fmt: skip
     return lines
 
 

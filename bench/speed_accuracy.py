@@ -17,16 +17,18 @@ Each fit runs in its own process (wall time and peak RSS are its own) and is kep
 repeats only the fits that did not finish (delete ``speed_accuracy_runs/`` to start over).
 Writes ``speed_accuracy.json`` and ``speed_accuracy.png``.
 
-Every fit compiles its programs, as a machine's first fit does. ``default`` runs twice: cold,
-writing a compilation cache of its own (``speed_accuracy_runs/compile_cache``, emptied
-first), and again with that cache warm, as every later fit on the machine runs
-(``sunstage fit`` keeps one by default). The paper's extrapolated time counts no
-compilation (per-epoch differences), so the warm ratio is the like-for-like one; both are
-reported.
+Every config runs twice. First cold, compiling its programs as a machine's first fit does
+and writing them to a compilation cache of its own (``speed_accuracy_runs/compile_cache``
+for ``default``, ``compile_cache_<config>`` for the others, emptied first); then again
+(``<config>_warm``) with that cache warm, as every later fit on the machine runs (``sunstage
+fit`` keeps one by default). The paper's extrapolated time counts no compilation
+(per-epoch differences), so the warm ratios are the like-for-like ones; both are reported,
+for every config (``paper_over_time``), and so is the fastest fit that relights at least as
+well as the shortened paper run (``fastest_at_paper_psnr``).
 
 Quick: every fit runs in this process (``bench.fits``), so a fit compiles only what no
 earlier fit did; its time on the chart is its wall time less the seconds JAX spent
-compiling during it (``seconds``; ``wall_s`` beside it), and ``default_warm`` is the same
+compiling during it (``seconds``; ``wall_s`` beside it), and ``<config>_warm`` is the same
 fit again with all its programs compiled.
 """
 
@@ -90,13 +92,25 @@ def _paper_config(out: pathlib.Path, coarse_epochs: int, epochs: int) -> pathlib
     return path
 
 
-def fit_cache_env(work: pathlib.Path, quick: bool) -> dict | None:
+def fit_cache_env(work: pathlib.Path, quick: bool, name: str = "compile_cache") -> dict | None:
     """Return the environment that points a full run's fits at a benchmark's own
-    compilation cache, ``work/compile_cache``; None in a quick run, whose fits run in the
+    compilation cache, ``work/name``; None in a quick run, whose fits run in the
     benchmark's process and use its cache."""
     from sunstage.xla_flags import CACHE_VARIABLE
 
-    return None if quick else {CACHE_VARIABLE: str(work / "compile_cache")}
+    return None if quick else {CACHE_VARIABLE: str(work / name)}
+
+
+def _cold_and_warm(capture: pathlib.Path, work: pathlib.Path, name: str, quick: bool) -> None:
+    """Fit ``name`` (not ``default``: :func:`default_fit`) cold into ``work/name``, writing
+    an emptied compilation cache of its own, then warm into ``work/name_warm`` from it."""
+    from bench.fits import run_fit
+
+    env = fit_cache_env(work, quick, f"compile_cache_{name}")
+    if env and older_than_capture(work / name / "run.json", capture):
+        shutil.rmtree(work / f"compile_cache_{name}", ignore_errors=True)
+    run_fit(capture, work / name, name, "--restart", env=env, in_process=quick)
+    run_fit(capture, work / f"{name}_warm", name, "--restart", env=env, in_process=quick)
 
 
 def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
@@ -135,6 +149,22 @@ def _row(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
     return {**timing, **_scores(fit_dir, capture, truth_sun)}
 
 
+def paper_ratios(rows: dict, paper_s: float, paper_psnr: float) -> dict:
+    """Return the paper's time over each fit's (``paper_over_time``, by the names of
+    ``rows``: ``{name: {"seconds", "relight_psnr_aligned", ...}}``), the fits that relight
+    at least as well as the paper run's ``paper_psnr`` (``at_least_paper_relight_psnr``)
+    and the fastest of those (``fastest_at_paper_psnr``: ``{"config", "paper_over_time"}``,
+    None when there is none)."""
+    ratios = {name: round(paper_s / row["seconds"], 1) for name, row in rows.items()}
+    as_good = [name for name, row in rows.items() if row["relight_psnr_aligned"] >= paper_psnr]
+    fastest = None
+    if as_good:
+        best = max(as_good, key=ratios.get)
+        fastest = {"config": best, "paper_over_time": ratios[best]}
+    return {"paper_over_time": ratios, "at_least_paper_relight_psnr": as_good,
+            "fastest_at_paper_psnr": fastest}  # fmt: skip
+
+
 def run(quick: bool, out_dir: pathlib.Path) -> dict:
     """Return the measurements and write them to ``out_dir/speed_accuracy.json``."""
     from bench.coarse import _capture
@@ -150,17 +180,15 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for name in CONFIGS:
-        fit_dir = work / name
         if name == "default":
             default_fit(out_dir, quick)
+            # The same fit again, every program in the cache the cold one wrote.
+            run_fit(capture, work / "default_warm", "default", "--restart",
+                    env=fit_cache_env(work, quick), in_process=quick)  # fmt: skip
         else:
-            run_fit(capture, fit_dir, name, "--restart", in_process=quick)
-        rows[name] = _row(fit_dir, capture, truth_sun)
-    # The same fit again, every program in the cache the cold one wrote.
-    warm_dir = work / "default_warm"
-    run_fit(capture, warm_dir, "default", "--restart", env=fit_cache_env(work, quick),
-            in_process=quick)  # fmt: skip
-    rows["default_warm"] = _row(warm_dir, capture, truth_sun)
+            _cold_and_warm(capture, work, name, quick)
+        for fit_name in (name, f"{name}_warm"):
+            rows[fit_name] = _row(work / fit_name, capture, truth_sun)
 
     # The paper's schedule: the coarse stage's per-epoch time from two lengths.
     coarse_epochs = QUICK_PAPER_COARSE_EPOCHS if quick else PAPER_COARSE_EPOCHS
@@ -209,22 +237,23 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
         "note": f"accuracy after {epochs} of {PAPER_FULL['photometric']} photometric epochs "
         "(on the default's coarse fit); time extrapolated to the full schedule",
     })  # fmt: skip
+    against_paper = paper_ratios(rows, full_s, paper["relight_psnr_aligned"])
     rows["paper"] = paper
-    default_s = rows["default"]["seconds"]
     cache = compilation_cache_folder()
     result = {
         "benchmark": "speed_accuracy",
         "quick": quick,
         "capture": capture.name,
-        # None: every fit but default_warm compiled its programs, as on a fresh machine
+        # None: every fit but the *_warm ones compiled its programs, as on a fresh machine
         # (bench.run's default).
         "compile_cache": None if cache is None else str(cache),
         "seconds_are": "wall time less compilation, fits in one process"
         if quick
         else "wall time, each fit in its own process",
         "configs": rows,
-        "paper_over_default_time": round(full_s / default_s, 1),
-        "paper_over_default_warm_time": round(full_s / rows["default_warm"]["seconds"], 1),
+        **against_paper,
+        "paper_over_default_time": against_paper["paper_over_time"]["default"],
+        "paper_over_default_warm_time": against_paper["paper_over_time"]["default_warm"],
         "default_minus_paper_relight_psnr": round(
             rows["default"]["relight_psnr_aligned"] - paper["relight_psnr_aligned"], 3
         ),
@@ -244,13 +273,17 @@ def _chart(result: dict, path: pathlib.Path) -> None:
 
     rows = result["configs"]
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
-    for index, (name, row) in enumerate(rows.items()):
-        paper = name == "paper"
+    # A config's cold and warm fits share a colour; warm ones are diamonds.
+    colours = {}
+    for name, row in rows.items():
+        paper, warm = name == "paper", name.endswith("_warm")
+        colour = colours.setdefault(name.removesuffix("_warm"), f"C{len(colours)}")
         seconds = row["full_schedule_s_extrapolated"] if paper else row["seconds"]
-        style = {"marker": "s" if paper else "o", "markersize": 8, "color": f"C{index}",
-                 "fillstyle": "none" if paper else "full"}  # fmt: skip
-        label = {"paper": f"paper ({row.get('epochs_run')} epochs run, time extrapolated)",
-                 "default_warm": "default, compilation cache warm"}.get(name, name)  # fmt: skip
+        style = {"marker": "s" if paper else "D" if warm else "o", "markersize": 8,
+                 "color": colour, "fillstyle": "none" if paper else "full"}  # fmt: skip
+        label = name.removesuffix("_warm") + (", compilation cache warm" if warm else "")
+        if paper:
+            label = f"paper ({row.get('epochs_run')} epochs run, time extrapolated)"
         left.plot([seconds], [row["relight_psnr_aligned"]], linestyle="", label=label, **style)
         right.plot([seconds], [row["sun_error_deg"]], linestyle="", label=label, **style)
         if not paper:
@@ -259,7 +292,7 @@ def _chart(result: dict, path: pathlib.Path) -> None:
             # its compilations, so its start is placed no earlier than zero.
             offset = max(row["seconds"] - row["timings"]["photometric_total"], 0.0)
             right.plot([offset + a["seconds"] for a in along],
-                       [a["sun_error_deg"] for a in along], "-", color=f"C{index}",
+                       [a["sun_error_deg"] for a in along], "-", color=colour,
                        alpha=0.4)  # fmt: skip
     for axis in (left, right):
         axis.set_xscale("log")

@@ -214,3 +214,36 @@ def test_a_full_ablation_run_fits_the_full_model_first_then_the_rest_side_by_sid
                                        - {"ablation_microfacet"})  # fmt: skip
     assert result["configs"]["ablation_microfacet"]["same_as_default"]
     assert (tmp_path / "ablations.md").is_file()
+
+
+def test_the_paper_ratios_name_the_fastest_fit_that_relights_as_well_as_the_paper_run():
+    from bench.speed_accuracy import paper_ratios
+
+    rows = {
+        "fast": {"seconds": 80.0, "relight_psnr_aligned": 24.0},  # below the paper run
+        "fast_warm": {"seconds": 50.0, "relight_psnr_aligned": 24.0},
+        "default": {"seconds": 160.0, "relight_psnr_aligned": 26.4},
+        "default_warm": {"seconds": 125.0, "relight_psnr_aligned": 26.5},
+    }
+    result = paper_ratios(rows, paper_s=10_000.0, paper_psnr=24.1)
+    assert result["paper_over_time"] == {
+        "fast": 125.0, "fast_warm": 200.0, "default": 62.5, "default_warm": 80.0,
+    }  # fmt: skip
+    assert result["at_least_paper_relight_psnr"] == ["default", "default_warm"]
+    assert result["fastest_at_paper_psnr"] == {"config": "default_warm", "paper_over_time": 80.0}
+    lines = report._speed_accuracy({
+        "configs": {}, "paper_over_default_time": 62.5, "default_minus_paper_relight_psnr": 2.3,
+        **result,
+    })  # fmt: skip
+    assert lines[-1].endswith(
+        "The fastest that relit at least as well as the shortened paper run: default_warm, "
+        "80.0× less time."
+    )
+    assert "fast_warm 200.0×" in lines[-1]
+    nothing = paper_ratios(rows, paper_s=10_000.0, paper_psnr=30.0)
+    assert nothing["fastest_at_paper_psnr"] is None
+    summary = {"configs": {}, "paper_over_default_time": 62.5,
+               "default_minus_paper_relight_psnr": -3.6, **nothing}  # fmt: skip
+    assert report._speed_accuracy(summary)[-1].endswith(
+        "No fit relit as well as the shortened paper run."
+    )
