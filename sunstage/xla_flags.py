@@ -60,9 +60,12 @@ from pathlib import Path
 
 CACHE_VARIABLE = "SUNSTAGE_COMPILE_CACHE"
 _CACHE_OFF = {"off", "0", "false", "no"}
-# Programs compiled faster than this are not worth a file each (a fit compiles hundreds of
-# one-operation programs in milliseconds; its steps take seconds).
-CACHE_MIN_COMPILE_SECONDS = 0.2
+# Every program is cached, however fast it compiles: a fit compiles hundreds of small ones
+# (the standard capture's default fit 534 programs under 0.2 s, 11 s of compiling in all),
+# and reading them back is faster. Its warm fit, alternating runs on 2026-12-25: 136.5,
+# 117.4, 139.2, 140.7 s with only programs over 0.2 s cached, 112.1, 111.8, 128.3,
+# 129.2 s with all (996 files, 9 MB).
+CACHE_MIN_COMPILE_SECONDS = 0.0
 # Beyond this size the least recently used entries go (the demo writes about 10 MB).
 CACHE_MAX_BYTES = 2 << 30
 FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters"

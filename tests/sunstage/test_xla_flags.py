@@ -68,7 +68,6 @@ hits = []
 jax.monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None)
 print(xla_flags.use_compilation_cache())
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # a tiny program too
 jax.jit(lambda x: jnp.sin(x) * 3.0 + x @ x.T)(jnp.ones((7, 7))).block_until_ready()
 print(len(hits))
 """
@@ -83,7 +82,7 @@ def test_a_second_process_reads_what_the_first_compiled(tmp_path):
                               capture_output=True, text=True)  # fmt: skip
         return done.stdout.split()
 
-    assert run() == [str(folder), "0"]  # compiled, and written
+    assert run() == [str(folder), "0"]  # compiled, and written, tiny as the program is
     assert any(folder.glob("*-cache"))
     used, hits = run()  # read back (the program and the eager ones before it)
     assert used == str(folder) and int(hits) >= 1
