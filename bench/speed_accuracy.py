@@ -101,16 +101,31 @@ def fit_cache_env(work: pathlib.Path, quick: bool, name: str = "compile_cache") 
     return None if quick else {CACHE_VARIABLE: str(work / name)}
 
 
-def _cold_and_warm(capture: pathlib.Path, work: pathlib.Path, name: str, quick: bool) -> None:
-    """Fit ``name`` (not ``default``: :func:`default_fit`) cold into ``work/name``, writing
-    an emptied compilation cache of its own, then warm into ``work/name_warm`` from it."""
+def _cache_name(config: str) -> str:
+    """The compilation cache a full run's ``config`` fits write (cold) and read (warm):
+    ``default``'s is the one the other benchmarks share."""
+    return "compile_cache" if config == "default" else f"compile_cache_{config}"
+
+
+def _cold_fit(capture: pathlib.Path, work: pathlib.Path, config: str, quick: bool) -> None:
+    """Fit ``config`` into ``work/config`` unless it is there, compiling every program into
+    its own compilation cache (emptied first, so the fit is cold)."""
     from bench.fits import run_fit
 
-    env = fit_cache_env(work, quick, f"compile_cache_{name}")
-    if env and older_than_capture(work / name / "run.json", capture):
-        shutil.rmtree(work / f"compile_cache_{name}", ignore_errors=True)
-    run_fit(capture, work / name, name, "--restart", env=env, in_process=quick)
-    run_fit(capture, work / f"{name}_warm", name, "--restart", env=env, in_process=quick)
+    env = fit_cache_env(work, quick, _cache_name(config))
+    if env and older_than_capture(work / config / "run.json", capture):
+        shutil.rmtree(work / _cache_name(config), ignore_errors=True)
+    run_fit(capture, work / config, config, "--restart", env=env, in_process=quick)
+
+
+def _cold_and_warm(capture: pathlib.Path, work: pathlib.Path, config: str, quick: bool) -> None:
+    """Fit ``config`` cold (:func:`_cold_fit`), then again into ``work/config_warm`` with
+    every program in the cache the cold fit wrote."""
+    from bench.fits import run_fit
+
+    _cold_fit(capture, work, config, quick)
+    env = fit_cache_env(work, quick, _cache_name(config))
+    run_fit(capture, work / f"{config}_warm", config, "--restart", env=env, in_process=quick)
 
 
 def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
@@ -122,15 +137,10 @@ def default_fit(out_dir: pathlib.Path, quick: bool) -> pathlib.Path:
     (emptied first), so that ``default_warm`` finds every program in it whoever made the
     fit. Quick: in this process (``bench.fits``)."""
     from bench.coarse import _capture
-    from bench.fits import run_fit
 
-    capture = _capture(quick, out_dir)
     work = pathlib.Path(out_dir) / RUNS
-    fit_dir, env = work / "default", fit_cache_env(work, quick)
-    if env and older_than_capture(fit_dir / "run.json", capture):
-        shutil.rmtree(work / "compile_cache", ignore_errors=True)  # cold: compiles everything
-    run_fit(capture, fit_dir, "default", "--restart", env=env, in_process=quick)
-    return fit_dir
+    _cold_fit(_capture(quick, out_dir), work, "default", quick)
+    return work / "default"
 
 
 def _row(fit_dir: pathlib.Path, capture: pathlib.Path, truth_sun) -> dict:
@@ -180,13 +190,7 @@ def run(quick: bool, out_dir: pathlib.Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     rows = {}
     for name in CONFIGS:
-        if name == "default":
-            default_fit(out_dir, quick)
-            # The same fit again, every program in the cache the cold one wrote.
-            run_fit(capture, work / "default_warm", "default", "--restart",
-                    env=fit_cache_env(work, quick), in_process=quick)  # fmt: skip
-        else:
-            _cold_and_warm(capture, work, name, quick)
+        _cold_and_warm(capture, work, name, quick)
         for fit_name in (name, f"{name}_warm"):
             rows[fit_name] = _row(work / fit_name, capture, truth_sun)
 

@@ -1,6 +1,7 @@
 """The benchmarks' summaries: stability rates, the ablation table, the report page."""
 
 import json
+import pathlib
 
 from bench import ablations, ceilings, photometric, report, stability
 
@@ -247,3 +248,35 @@ def test_the_paper_ratios_name_the_fastest_fit_that_relights_as_well_as_the_pape
     assert report._speed_accuracy(summary)[-1].endswith(
         "No fit relit as well as the shortened paper run."
     )
+
+
+def test_each_config_fits_cold_into_an_emptied_cache_of_its_own_then_warm_from_it(
+    tmp_path, monkeypatch
+):
+    from bench import fits, speed_accuracy
+    from sunstage.xla_flags import CACHE_VARIABLE
+
+    calls = []
+
+    def fake_fit(capture, out, config, *extra, env=None, in_process=False):
+        folder = pathlib.Path(env[CACHE_VARIABLE])
+        calls.append((out.name, config, folder.name, any(folder.glob("*"))))
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{out.name}-cache").write_text("")  # what the fit compiled
+
+    monkeypatch.setattr(fits, "run_fit", fake_fit)
+    capture = tmp_path / "capture"
+    capture.mkdir()
+    (capture / "transforms.json").write_text("{}")
+    work = tmp_path / "runs"
+    stale = work / "compile_cache_fast"
+    stale.mkdir(parents=True)
+    (stale / "old-cache").write_text("")  # an earlier capture's programs
+    for config in ("fast", "default"):
+        speed_accuracy._cold_and_warm(capture, work, config, quick=False)
+    assert calls == [
+        ("fast", "fast", "compile_cache_fast", False),  # emptied first: cold
+        ("fast_warm", "fast", "compile_cache_fast", True),
+        ("default", "default", "compile_cache", False),  # the cache the benchmarks share
+        ("default_warm", "default", "compile_cache", True),
+    ]
